@@ -1,0 +1,23 @@
+"""jaxdsc — adaptive fuzzy dynamic surface control of delayed, hysteretic plants in JAX.
+
+Reference implementation of Yue, Wei, Chen & Zhang (2017), Int. J. Adv. Robotic Systems,
+DOI 10.1177/1729881417733886, as a pure, jitted, vmappable ``lax.scan``.
+"""
+
+from . import controller, delay, fuzzy, hysteresis, observer, plants, presets, reference, scenario, sim
+from .controller import ControllerState, Gains
+from .fuzzy import FuzzyRules
+from .hysteresis import Backlash
+from .plants import Plant, PlantParams
+from .reference import SumOfSines
+from .scenario import ControllerInit, Scenario, SimConfig, stack, validate
+from .sim import Result, rollout, rollout_batch, simulate, step
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Backlash", "ControllerInit", "ControllerState", "FuzzyRules", "Gains", "Plant", "PlantParams",
+    "Result", "Scenario", "SimConfig", "SumOfSines", "controller", "delay", "fuzzy", "hysteresis",
+    "observer", "plants", "presets", "reference", "rollout", "rollout_batch", "scenario", "sim",
+    "simulate", "stack", "step", "validate",
+]

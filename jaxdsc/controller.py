@@ -1,0 +1,198 @@
+"""Adaptive fuzzy DSC controller, S-6: error surfaces, DSC filters (50)-(52), virtual and
+actual control laws (54)-(56), adaptive laws (60)-(61) and the projection of ĉ (S-8).
+
+Everything here is a pure function of (gains, controller state, measured y, reference);
+the controller never sees the plant state, only y = x_1 (output feedback).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import fuzzy, observer
+from ._pytree import pytree_dataclass
+
+Array = jax.Array
+
+
+@pytree_dataclass
+class Gains:
+    """Design parameters of S-6 / S-7.4 (all traced: tunable and vmappable).
+
+    lam:         (n,)   λ_i, surface gains in (54)-(56) (> 0).
+    tau:         (n-1,) τ_i, DSC filter time constants of (50), seconds (> 0).
+    gamma:       (n,)   γ_i, θ̂_i adaptation gains of (61) (> 0).
+    sigma_theta: (n,)   σ̄_i, θ̂_i leakage of (61) (> 0).
+    sigma_omega: (n-1,) σ̃_i, ω̂_i leakage of (61), i = 2..n (> 0).
+    sigma_beta:  ()     σ_1, β̂_1 leakage of (60) (> 0).
+    sigma_c:     ()     σ_2, ĉ leakage of (60) (> 0).
+    sigma_eps:   ()     σ_3, ε̂_1 leakage of (60) (> 0).
+    kappa:       ()     κ, tanh smoothing width in (54)-(56), (60) (> 0).
+    ell:         ()     ℓ_1, Young constant of the β̂ term in (54) (> 0).
+    varsigma:    ()     ς, ĉ adaptation gain in (60) (> 0).
+    eps:         ()     ε, LMI constant of (17) that enters the ĉ law (> 0).
+    P:           (n,n)  observer LMI solution of (17); the ĉ law uses its spectral norm.
+    K:           (n,)   observer gains k_i of (15).
+    c_min:       ()     lower bound of the ĉ projection (S-8) (> 0).
+    """
+
+    lam: Array
+    tau: Array
+    gamma: Array
+    sigma_theta: Array
+    sigma_omega: Array
+    sigma_beta: Array
+    sigma_c: Array
+    sigma_eps: Array
+    kappa: Array
+    ell: Array
+    varsigma: Array
+    eps: Array
+    P: Array
+    K: Array
+    c_min: Array
+
+
+@pytree_dataclass
+class ControllerState:
+    """Dynamic controller states (n = plant order, Q = rule count).
+
+    x_hat (n,): observer states (15).  alpha (n-1,): DSC filter outputs α_i (50).
+    theta (n, Q): θ̂_i (61).  beta, eps: β̂_1, ε̂_1 (60).  omega (n-1,): ω̂_i, i = 2..n (61).
+    c_hat: ĉ (60).
+    """
+
+    x_hat: Array
+    alpha: Array
+    theta: Array
+    beta: Array
+    eps: Array
+    omega: Array
+    c_hat: Array
+
+
+class Aux(NamedTuple):
+    """Intermediate controller signals at one evaluation (shared by observer and adaptive laws)."""
+
+    z: Array  # (n,) z_1 = y - y_r, z_i = x̂_i - α_{i-1}
+    alpha_d: Array  # (n-1,) α_{i,d}
+    alpha_dot: Array  # (n-1,) α̇_i = (α_{i,d} - α_i)/τ_i
+    alpha: Array  # (n-1,) α_i actually used (= α_{i,d} in init mode)
+    psi: Array  # (n, Q) ψ_i(x̂̄_i)
+    theta_psi: Array  # (n,) θ̂_i^T ψ_i
+    psiz_sq: Array  # ψ_Z(Z_1)^T ψ_Z(Z_1)
+    bracket: Array  # N, the bracket of (56): v = N / ĉ
+
+
+def p_norm_sq(P: Array) -> Array:
+    """||P||_2^2 (spectral norm, A20) of a symmetric positive definite P."""
+    return jnp.max(jnp.linalg.eigvalsh(0.5 * (P + P.T))) ** 2
+
+
+def c_law_gain(gains: Gains) -> Array:
+    """a = 16 ς ε ||P||^2, the coefficient of ĉ v^2 in (60) (0.084711 in the example)."""
+    return 16.0 * gains.varsigma * gains.eps * p_norm_sq(gains.P)
+
+
+def control(
+    gains: Gains,
+    rules: fuzzy.FuzzyRules,
+    cs: ControllerState,
+    y: Array,
+    yr: Array,
+    yr_dot: Array,
+    init: bool = False,
+) -> tuple[Array, Aux]:
+    """Control input v of (56) and the intermediate signals.
+
+    With ``init=True`` the DSC filters are taken at their initial value α_i(0) = α_{i,d}(0)
+    (51), i.e. α_i := α_{i,d} and α̇_i = 0 (used once to initialise the state).
+    """
+    n = cs.x_hat.shape[-1]
+    xh = cs.x_hat
+    e1 = y - xh[0]  # output estimation error y - x̂_1
+    psi = [fuzzy.basis(xh[: i + 1], rules) for i in range(n)]  # ψ_i(x̂̄_i)
+    theta_psi = jnp.stack([jnp.dot(cs.theta[i], psi[i]) for i in range(n)])
+    z1 = y - yr
+    psiz = fuzzy.basis(jnp.stack([z1, y]), rules)  # ψ_Z(Z_1), Z_1 = [z_1, y] (A19)
+    psiz_sq = jnp.dot(psiz, psiz)
+    # eq. (54): α_{1,d}
+    a_d = (
+        -gains.lam[0] * z1
+        - theta_psi[0]
+        - cs.beta / (2.0 * gains.ell**2) * psiz_sq * z1
+        - 0.5 * z1  # A18: cancels z_1^2/2 of the Young bound (48)
+        - cs.eps * jnp.tanh(z1 / gains.kappa)
+        + yr_dot
+    )
+    zs, ads, adots, alphas = [z1], [], [], []
+    for i in range(1, n):
+        alpha_prev = a_d if init else cs.alpha[i - 1]
+        adot_prev = (a_d - alpha_prev) / gains.tau[i - 1]  # (50): α̇ = (α_d - α)/τ
+        ads.append(a_d)
+        adots.append(adot_prev)
+        alphas.append(alpha_prev)
+        zi = xh[i] - alpha_prev
+        zs.append(zi)
+        # eq. (55) for 2 <= i <= n-1; for i = n this is the bracket N of (56)
+        a_d = (
+            -gains.lam[i] * zi
+            - zs[i - 1]
+            + adot_prev
+            - gains.K[i] * e1
+            - cs.omega[i - 1] * jnp.tanh(zi / gains.kappa)
+            - theta_psi[i]
+        )
+    bracket = a_d
+    v = bracket / cs.c_hat  # eq. (56)
+    aux = Aux(
+        z=jnp.stack(zs),
+        alpha_d=jnp.stack(ads),
+        alpha_dot=jnp.stack(adots),
+        alpha=jnp.stack(alphas),
+        psi=jnp.stack(psi),
+        theta_psi=theta_psi,
+        psiz_sq=psiz_sq,
+        bracket=bracket,
+    )
+    return v, aux
+
+
+def c_hat_rhs(gains: Gains, a: Array, c_hat: Array, c0: Array, v: Array, projection: bool) -> Array:
+    """dĉ/dt of (60), with the projection of S-8 when ``projection`` is set.
+
+    ĉ̇ = -a ĉ v^2 - σ_2 (ĉ - ĉ_0), a = 16 ς ε ||P||^2 (:func:`c_law_gain`, computed once per
+    run); projected: 0 if ĉ <= ĉ_min and the RHS < 0.
+    """
+    rhs = -a * c_hat * v * v - gains.sigma_c * (c_hat - c0)
+    if projection:
+        rhs = jnp.where((c_hat <= gains.c_min) & (rhs < 0), jnp.zeros_like(rhs), rhs)
+    return rhs
+
+
+def derivatives(
+    gains: Gains,
+    cs: ControllerState,
+    aux: Aux,
+    y: Array,
+    v: Array,
+    c0: Array,
+    a: Array,
+    projection: bool,
+) -> ControllerState:
+    """Time derivatives of every controller state: observer (15), filters (50), laws (60)-(61)."""
+    z = aux.z
+    z1 = z[0]
+    th = jnp.tanh(z / gains.kappa)
+    return ControllerState(
+        x_hat=observer.derivatives(cs.x_hat, y, aux.theta_psi, gains.K, cs.c_hat, v),  # (15)
+        alpha=aux.alpha_dot,  # (50)
+        theta=gains.gamma[:, None] * z[:, None] * aux.psi - gains.sigma_theta[:, None] * cs.theta,  # (61)
+        beta=aux.psiz_sq * z1 * z1 - gains.sigma_beta * cs.beta,  # (60), A16
+        eps=z1 * th[0] - gains.sigma_eps * cs.eps,  # (60)
+        omega=z[1:] * th[1:] - gains.sigma_omega * cs.omega,  # (61), A17
+        c_hat=c_hat_rhs(gains, a, cs.c_hat, c0, v, projection),  # (60), S-8
+    )

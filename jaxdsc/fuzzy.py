@@ -1,0 +1,95 @@
+"""Fuzzy logic system, eq. (4)-(6): Gaussian memberships, product inference, centre average.
+
+With singleton fuzzification, product inference and centre-average defuzzification the
+fuzzy system is ``y(x) = theta^T psi(x)`` with the normalised basis
+
+    psi_l(x) = prod_j mu_l(x_j) / sum_l' prod_j mu_l'(x_j),
+    mu_l(x_j) = exp(-1/2 ((x_j - a_l) / s_l)^2).
+
+Following S-4, rule ``l`` uses the ``l``-th fuzzy set on *every* input component (no grid),
+so the rule count ``Q`` is the same for every input dimension.  The basis is computed as a
+softmax of log-weights; the common ``x_j^2`` term is removed analytically, so the basis is
+finite and exact even for inputs far outside the rule range (S-4: "compute it as a softmax
+of the log-weights, so that it does not underflow").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+_X_CLIP = 1e15  # |x| beyond this is treated as this (keeps x^2 finite in float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class FuzzyRules:
+    """Static rule base: centres ``a_l`` and widths ``s_l`` of the Q Gaussian sets (hashable)."""
+
+    centres: tuple[float, ...]
+    widths: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.centres) != len(self.widths) or len(self.centres) == 0:
+            raise ValueError(
+                f"FuzzyRules: centres ({len(self.centres)}) and widths ({len(self.widths)}) "
+                "must be non-empty and of equal length"
+            )
+        if not all(np.isfinite(self.centres)):
+            raise ValueError("FuzzyRules.centres must be finite")
+        if not all(np.isfinite(w) and w > 0 for w in self.widths):
+            raise ValueError("FuzzyRules.widths must be finite and > 0")
+
+    @property
+    def n_rules(self) -> int:
+        return len(self.centres)
+
+    @staticmethod
+    def uniform(lo: float, hi: float, q: int, width: float) -> FuzzyRules:
+        """``q`` equally spaced centres on [lo, hi], all of width ``width``."""
+        c = np.linspace(lo, hi, q)
+        return FuzzyRules(tuple(float(v) for v in c), tuple(float(width) for _ in range(q)))
+
+
+def paper_rules() -> FuzzyRules:
+    """The 7 rules of S-4: centres -1.5, -1, ..., 1.5 and width 1."""
+    return FuzzyRules.uniform(-1.5, 1.5, 7, 1.0)
+
+
+def log_weights(x: Array, rules: FuzzyRules) -> Array:
+    """Log firing strengths up to an additive constant common to all rules.
+
+    x: (..., d) input; returns (..., Q).
+    log w_l = sum_j [ -x_j^2/2 (1/s_l^2 - 1/s_1^2) + x_j a_l/s_l^2 - a_l^2/(2 s_l^2) ]
+    (the -x_j^2/(2 s_1^2) part is common to every rule and cancels in the normalisation).
+    """
+    a = np.asarray(rules.centres, dtype=np.float64)
+    s2 = np.asarray(rules.widths, dtype=np.float64) ** 2
+    quad = -0.5 * (1.0 / s2 - 1.0 / s2[0])  # exactly zero for equal widths
+    lin = a / s2
+    const = -0.5 * a**2 / s2
+    x = jnp.clip(x, -_X_CLIP, _X_CLIP)
+    dtype = x.dtype
+    d = x.shape[-1]
+    out = jnp.asarray(d * const, dtype) + jnp.sum(x, axis=-1, keepdims=True) * jnp.asarray(lin, dtype)
+    if np.any(quad != 0.0):
+        out = out + jnp.sum(x * x, axis=-1, keepdims=True) * jnp.asarray(quad, dtype)
+    return out
+
+
+def basis(x: Array, rules: FuzzyRules) -> Array:
+    """Normalised fuzzy basis psi(x), eq. (5): (..., d) -> (..., Q), rows sum to one."""
+    return jax.nn.softmax(log_weights(x, rules), axis=-1)
+
+
+def basis_reference(x: Array, rules: FuzzyRules) -> Array:
+    """Direct product/ratio form of eq. (5) (underflows for large |x|; for tests only)."""
+    a = jnp.asarray(rules.centres)
+    s = jnp.asarray(rules.widths)
+    mu = jnp.exp(-0.5 * ((x[..., :, None] - a) / s) ** 2)  # (..., d, Q)
+    w = jnp.prod(mu, axis=-2)
+    return w / jnp.sum(w, axis=-1, keepdims=True)

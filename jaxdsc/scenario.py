@@ -1,0 +1,325 @@
+"""Scenario: plant + reference + gains + initial state + simulation settings, and its validation.
+
+Three kinds of data (see the developers' brief):
+
+* plant parameters (:class:`~jaxdsc.plants.PlantParams`) and the reference — traced, vmappable;
+* controller gains (:class:`~jaxdsc.controller.Gains`) — traced, differentiated by the tuner;
+* static configuration (:class:`SimConfig`, the :class:`~jaxdsc.plants.Plant` callables, the
+  fuzzy rule base) — hashable, passed to ``jax.jit`` as static.
+
+Validation happens here, in Python, before anything is traced: every problem raises a
+``ValueError`` that names the field and the allowed range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import delay
+from ._pytree import pytree_dataclass, static_field
+from .controller import Gains
+from .fuzzy import FuzzyRules
+from .plants import Plant, PlantParams
+from .reference import SumOfSines
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static simulation settings.
+
+    dt:          integration step h (s), fixed-step RK4 (S-9).
+    t_final:     horizon (s); a multiple of ``record_dt``.
+    record_dt:   spacing of the record grid (s); a multiple of ``dt`` (default 10 ms, S-9).
+    projection:  apply the ĉ projection of S-8 (preset ``yue2017``); False is the literal paper.
+    divergence_bound: a trajectory is flagged diverged once any |state| or |v| exceeds this,
+                 or a value is not finite, or ĉ <= 0.
+    transient:   start (s) of the "after the transient" window of the metrics and the cost;
+                 None means t_final / 2 (25 s on the paper's 50 s horizon).
+    """
+
+    dt: float = 5e-4
+    t_final: float = 50.0
+    record_dt: float = 0.01
+    projection: bool = True
+    divergence_bound: float = 1e6
+    transient: float | None = None
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.t_final / self.dt))
+
+    @property
+    def stride(self) -> int:
+        return int(round(self.record_dt / self.dt))
+
+    @property
+    def transient_time(self) -> float:
+        return 0.5 * self.t_final if self.transient is None else float(self.transient)
+
+    @property
+    def n_records(self) -> int:
+        return self.steps // self.stride + 1
+
+
+@pytree_dataclass
+class ControllerInit:
+    """Initial values of the controller states (S-7.4); α_i(0) = α_{i,d}(0) is derived (51).
+
+    x_hat0 (n,), theta0 (n, Q), beta0 (), eps0 (), omega0 (n-1,), c0 () = ĉ(0) = ĉ_0 (> 0),
+    phi0 () = φ(v(0)) (A11).
+    """
+
+    x_hat0: Array
+    theta0: Array
+    beta0: Array
+    eps0: Array
+    omega0: Array
+    c0: Array
+    phi0: Array
+
+
+@pytree_dataclass
+class Scenario:
+    """One closed loop: ``plant`` (static), ``params``, ``reference``, ``gains``, initial plant
+    state ``x0`` (n,), constant pre-history ``history`` (n,) for t < 0, controller ``init``,
+    static fuzzy ``rules`` and static ``config``.  Immutable; use ``.replace``.
+    """
+
+    params: PlantParams
+    reference: SumOfSines
+    gains: Gains
+    x0: Array
+    history: Array
+    init: ControllerInit
+    plant: Plant = static_field()
+    rules: FuzzyRules = static_field()
+    config: SimConfig = static_field(default_factory=SimConfig)
+
+    @property
+    def n(self) -> int:
+        return self.plant.n
+
+    def with_config(self, **changes: Any) -> Scenario:
+        """A copy with fields of :class:`SimConfig` changed (e.g. ``dt=2e-4, t_final=10``)."""
+        allowed = {f.name for f in dataclasses.fields(SimConfig)}
+        bad = set(changes) - allowed
+        if bad:
+            raise ValueError(f"unknown simulation setting(s) {sorted(bad)}; allowed: {sorted(allowed)}")
+        return self.replace(config=dataclasses.replace(self.config, **changes))
+
+
+# ----------------------------------------------------------------------------------------------
+# validation
+# ----------------------------------------------------------------------------------------------
+
+_POSITIVE_GAINS = (
+    "lam", "tau", "gamma", "sigma_theta", "sigma_omega", "sigma_beta", "sigma_c", "sigma_eps",
+    "kappa", "ell", "varsigma", "eps", "c_min",
+)
+
+
+def _np(x: Any) -> np.ndarray:
+    return np.asarray(jax.device_get(x))
+
+
+def _check_shape(name: str, x: Any, shape: tuple[int, ...], batch: tuple[int, ...]) -> None:
+    got = tuple(np.shape(x))
+    want = batch + shape
+    if got != want:
+        raise ValueError(f"{name} has shape {got}, expected {want}" + (" (batch axis first)" if batch else ""))
+
+
+def _check_finite(name: str, x: Any) -> None:
+    a = _np(x)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite (contains NaN or inf)")
+
+
+def validate_config(cfg: SimConfig) -> None:
+    """Check the static settings (dt, horizon, record grid)."""
+    for name in ("dt", "t_final", "record_dt", "divergence_bound"):
+        val = getattr(cfg, name)
+        if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be a finite number > 0 (got {val!r})")
+    if cfg.dt > cfg.record_dt:
+        raise ValueError(f"dt ({cfg.dt}) must be <= record_dt ({cfg.record_dt})")
+    if abs(cfg.stride * cfg.dt - cfg.record_dt) > 1e-9 * max(1.0, cfg.record_dt):
+        raise ValueError(f"record_dt ({cfg.record_dt}) must be an integer multiple of dt ({cfg.dt})")
+    n_rec = cfg.t_final / cfg.record_dt
+    if abs(n_rec - round(n_rec)) > 1e-6 or round(n_rec) < 1:
+        raise ValueError(
+            f"t_final ({cfg.t_final}) must be a positive integer multiple of record_dt ({cfg.record_dt})"
+        )
+    tr = cfg.transient_time
+    if not (math.isfinite(tr) and 0 <= tr < cfg.t_final):
+        raise ValueError(f"transient must be in [0, t_final) = [0, {cfg.t_final}) s (got {cfg.transient})")
+
+
+def validate(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
+    """Check a scenario (or a stacked batch with leading shape ``batch``) before tracing.
+
+    Raises ``ValueError`` naming the field and its allowed range.
+    """
+    cfg = sc.config
+    validate_config(cfg)
+    n, q = sc.plant.n, sc.rules.n_rules
+    g = sc.gains
+    shapes = {
+        "lam": (n,), "tau": (n - 1,), "gamma": (n,), "sigma_theta": (n,), "sigma_omega": (n - 1,),
+        "sigma_beta": (), "sigma_c": (), "sigma_eps": (), "kappa": (), "ell": (), "varsigma": (),
+        "eps": (), "P": (n, n), "K": (n,), "c_min": (),
+    }
+    for name, shape in shapes.items():
+        _check_shape(f"gains.{name}", getattr(g, name), shape, batch)
+        _check_finite(f"gains.{name}", getattr(g, name))
+    for name in _POSITIVE_GAINS:
+        a = _np(getattr(g, name))
+        if not np.all(a > 0):
+            raise ValueError(f"gains.{name} must be > 0 (got min {a.min():g}); allowed range (0, inf)")
+    pe = np.linalg.eigvalsh(_np(g.P).reshape((-1, n, n)))
+    if not np.all(pe > 0):
+        raise ValueError("gains.P must be symmetric positive definite (eigenvalues > 0)")
+    ini = sc.init
+    for name, shape in {"x_hat0": (n,), "theta0": (n, q), "beta0": (), "eps0": (), "omega0": (n - 1,),
+                        "c0": (), "phi0": ()}.items():
+        if name == "theta0" and np.shape(ini.theta0)[len(batch):] != (n, q):
+            raise ValueError(
+                f"init.theta0 has shape {np.shape(ini.theta0)[len(batch):]}, expected (n, Q) = ({n}, {q}): "
+                f"θ̂ length must equal the rule count Q = {q}"
+            )
+        _check_shape(f"init.{name}", getattr(ini, name), shape, batch)
+        _check_finite(f"init.{name}", getattr(ini, name))
+    if not np.all(_np(ini.c0) > 0):
+        raise ValueError("init.c0 (ĉ(0)) must be > 0")
+    if cfg.projection and not np.all(_np(ini.c0) >= _np(g.c_min)):
+        raise ValueError("init.c0 (ĉ(0)) must be >= gains.c_min when the projection is on")
+    _check_shape("x0", sc.x0, (n,), batch)
+    _check_finite("x0", sc.x0)
+    _check_shape("history", sc.history, (n,), batch)
+    _check_finite("history", sc.history)
+    hp = sc.params.hysteresis
+    for name in ("alpha", "c", "B1"):
+        _check_shape(f"params.hysteresis.{name}", getattr(hp, name), (), batch)
+        _check_finite(f"params.hysteresis.{name}", getattr(hp, name))
+    if not np.all(_np(hp.alpha) > 0):
+        raise ValueError("params.hysteresis.alpha must be > 0")
+    if not np.all(_np(hp.c) > 0):
+        raise ValueError("params.hysteresis.c must be > 0")
+    if not np.all(_np(hp.c) > _np(hp.B1)):
+        raise ValueError("params.hysteresis: c must be > B1 (eq. (12))")
+    for k, v in sc.params.coeffs.items():
+        _check_finite(f"params.coeffs[{k!r}]", v)
+    ref = sc.reference
+    m = np.shape(ref.amplitude)[len(batch):]
+    for name in ("amplitude", "frequency", "phase"):
+        _check_shape(f"reference.{name}", getattr(ref, name), m, batch)
+        _check_finite(f"reference.{name}", getattr(ref, name))
+    _check_shape("reference.offset", ref.offset, (), batch)
+    _check_finite("reference.offset", ref.offset)
+    check_delays(sc, batch)
+
+
+def _delay_extremes(sc: Scenario, batch: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) over the step grid t_k = k h (k = 0..steps) of every delay, per channel."""
+    plant, cfg = sc.plant, sc.config
+    n_ch = plant.n_disc + plant.n_dist
+    if n_ch == 0:
+        return np.zeros(0), np.zeros(0)
+
+    def delays(coeffs: Any, t: Array) -> Array:
+        return jnp.concatenate(
+            [jnp.reshape(plant.discrete_delays(coeffs, t), (-1,)), jnp.reshape(plant.distributed_delays(coeffs, t), (-1,))]
+        )
+
+    chunk = 4096
+    n_chunks = cfg.steps // chunk + 1
+    dt = cfg.dt
+
+    def extremes(coeffs: Any) -> tuple[Array, Array]:
+        def body(carry: tuple[Array, Array], i: Array) -> tuple[tuple[Array, Array], None]:
+            k = i * chunk + jnp.arange(chunk)
+            t = jnp.minimum(k, cfg.steps).astype(jnp.result_type(float)) * dt
+            d = jax.vmap(lambda tt: delays(coeffs, tt))(t)
+            return (jnp.minimum(carry[0], d.min(0)), jnp.maximum(carry[1], d.max(0))), None
+
+        init = (jnp.full((n_ch,), jnp.inf), jnp.full((n_ch,), -jnp.inf))
+        (lo, hi), _ = jax.lax.scan(body, init, jnp.arange(n_chunks))
+        return lo, hi
+
+    fn = extremes
+    for _ in batch:
+        fn = jax.vmap(fn)
+    lo, hi = jax.jit(fn)(sc.params.coeffs)
+    return _np(lo), _np(hi)
+
+
+def check_delays(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
+    """Every delay must lie in [0, plant.max_delay] on the whole step grid of the horizon."""
+    plant = sc.plant
+    lo, hi = _delay_extremes(sc, batch)
+    if lo.size == 0:
+        return
+    names = [f"discrete delay {j}" for j in range(plant.n_disc)] + [
+        f"distributed delay {k}" for k in range(plant.n_dist)
+    ]
+    lo = lo.reshape((-1, len(names))).min(0)
+    hi = hi.reshape((-1, len(names))).max(0)
+    for j, name in enumerate(names):
+        if not (np.isfinite(lo[j]) and np.isfinite(hi[j])):
+            raise ValueError(f"{name} of plant {plant.name!r} is not finite on the time grid")
+        if lo[j] < 0:
+            raise ValueError(
+                f"{name} of plant {plant.name!r} goes negative (min {lo[j]:.4g} s) on [0, t_final]; "
+                f"allowed range [0, max_delay = {plant.max_delay}] s"
+            )
+        if hi[j] > plant.max_delay * (1 + 1e-6):
+            raise ValueError(
+                f"{name} of plant {plant.name!r} reaches {hi[j]:.4g} s, longer than the history buffer "
+                f"(plant.max_delay = {plant.max_delay} s); allowed range [0, {plant.max_delay}] s"
+            )
+
+
+def history_length(sc: Scenario) -> int:
+    """Static ring-buffer length for this scenario's plant and step."""
+    return delay.buffer_length(sc.plant.max_delay, sc.config.dt)
+
+
+def as_float(tree: Any) -> Any:
+    """Cast every leaf to the default float dtype (float32, or float64 under jax_enable_x64)."""
+    dtype = jnp.result_type(float)
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype), tree)
+
+
+def stack(scenarios: list[Scenario]) -> Scenario:
+    """Stack scenarios that differ only in array values along a new leading axis.
+
+    All members must share the plant, rule base, config and every array shape.
+    """
+    if not scenarios:
+        raise ValueError("stack: need at least one scenario")
+    s0 = scenarios[0]
+    t0 = jax.tree.structure(s0)
+    shapes0 = [np.shape(x) for x in jax.tree.leaves(s0)]
+    for i, s in enumerate(scenarios[1:], 1):
+        if jax.tree.structure(s) != t0:
+            raise ValueError(
+                f"stack: scenario {i} differs from scenario 0 in its static parts "
+                "(plant, rules, config) or tree structure; only array values may differ"
+            )
+        shapes = [np.shape(x) for x in jax.tree.leaves(s)]
+        if shapes != shapes0:
+            raise ValueError(f"stack: scenario {i} has array shapes different from scenario 0")
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *scenarios)
+
+
+def batch_shape(sc: Scenario) -> tuple[int, ...]:
+    """Leading batch shape of a (possibly stacked) scenario, read off x0."""
+    return tuple(np.shape(sc.x0)[:-1])

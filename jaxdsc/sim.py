@@ -1,0 +1,435 @@
+"""The closed loop as one pure, jitted ``lax.scan`` (S-9).
+
+One step (fixed-step explicit RK4, step h):
+
+1. write the node sample of the delayed signals into the ring buffer (write first, PERF_NOTES);
+2. at each RK stage (t_k, t_k + h/2, t_k + h/2, t_k + h): read the delayed values at the stage
+   time, evaluate the controller (observer states -> z_i, filters, v), the hysteresis
+   φ = c v + H(u_k, v_k -> v) exactly (S-2), the plant, observer and adaptive derivatives;
+3. RK4 combine, clamp ĉ (S-8 projection), accumulate the cost integrals, check divergence
+   (a diverged trajectory is frozen and flagged, never NaN), and every ``stride`` steps
+   record the node outputs.
+
+``simulate`` is the single implementation; ``rollout``, ``rollout_batch``, the cost, the
+tuner and Monte Carlo are thin layers over it.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import controller, delay, hysteresis, plants
+from ._pytree import pytree_dataclass
+from .controller import ControllerState
+from .scenario import Scenario, SimConfig, as_float, batch_shape, history_length, validate
+
+Array = jax.Array
+
+RECORD_FIELDS = (
+    "t", "y", "yr", "z1", "x", "x_hat", "v", "phi", "c_hat", "beta1_hat", "eps1_hat",
+    "theta_hat_norm", "z", "alpha", "omega_hat", "valid",
+)
+
+
+@pytree_dataclass
+class Integrals:
+    """Running integrals and extremes over the step grid (left-point rule), per trajectory.
+
+    iz1:      ∫_0^t z_1² dt              iz1_late: ∫_{transient}^t z_1² dt
+    iv2:      ∫ v² dt                    idv2:     ∫ v̇² dt, v̇ as (v_k - v_{k-1})/h
+    ipen:     ∫ max(|v| - M, 0)² dt     (M = ``v_limit``, Assumption 4)
+    max_z1_late: max |z_1| after the transient;  max_v: max |v|;  max_v_late: max |v| after it.
+    """
+
+    iz1: Array
+    iz1_late: Array
+    iv2: Array
+    idv2: Array
+    ipen: Array
+    max_z1_late: Array
+    max_v: Array
+    max_v_late: Array
+
+
+@pytree_dataclass
+class Dyn:
+    """The integrated state: plant x (n,), cumulative integrals F (n_dist,), controller states."""
+
+    x: Array
+    F: Array
+    ctrl: ControllerState
+
+
+@pytree_dataclass
+class SimState:
+    """``lax.scan`` carry.  k: node index; dyn: states at node k; u, v_prev: hysteresis offset
+    φ - c v and control at node k - 1; buf: (S, L) ring buffer; acc: integrals; diverged,
+    t_diverged: divergence flag and the time it was raised (inf if never)."""
+
+    k: Array
+    dyn: Dyn
+    u: Array
+    v_prev: Array
+    buf: Array
+    acc: Integrals
+    diverged: Array
+    t_diverged: Array
+
+
+@pytree_dataclass
+class Result:
+    """Output of :func:`simulate`: records on the record grid (leading axis: record index,
+    after any batch axes) plus per-trajectory flags and integrals.
+
+    t (R,) s; y, yr, z1, v, phi, c_hat, beta1_hat, eps1_hat (R,); x, x_hat, z (R, n);
+    theta_hat_norm (R, n) = ||θ̂_i||_2; alpha (R, n-1) DSC filter outputs; omega_hat (R, n-1);
+    valid (R,) False after divergence (values there are the frozen last state);
+    diverged () bool; t_diverged () s (inf if not diverged); integrals: :class:`Integrals`.
+    Fields not requested by ``record`` are None.
+    """
+
+    diverged: Array
+    t_diverged: Array
+    integrals: Integrals
+    t: Array | None = None
+    y: Array | None = None
+    yr: Array | None = None
+    z1: Array | None = None
+    x: Array | None = None
+    x_hat: Array | None = None
+    v: Array | None = None
+    phi: Array | None = None
+    c_hat: Array | None = None
+    beta1_hat: Array | None = None
+    eps1_hat: Array | None = None
+    theta_hat_norm: Array | None = None
+    z: Array | None = None
+    alpha: Array | None = None
+    omega_hat: Array | None = None
+    valid: Array | None = None
+
+
+# ----------------------------------------------------------------------------------------------
+# building blocks
+# ----------------------------------------------------------------------------------------------
+
+
+def _signals(sc: Scenario, x: Array, F: Array) -> Array:
+    """Values of the buffered signals: delayed states, then cumulative integrals.  (S,)"""
+    return jnp.concatenate([x[jnp.asarray(sc.plant.delayed_states, dtype=jnp.int32)], F])
+
+
+def _delays(sc: Scenario, t: Array) -> Array:
+    c = sc.params.coeffs
+    return jnp.concatenate(
+        [
+            jnp.reshape(sc.plant.discrete_delays(c, t), (-1,)),
+            jnp.reshape(sc.plant.distributed_delays(c, t), (-1,)),
+        ]
+    )
+
+
+def _ctrl_init(sc: Scenario, y: Array, t: Array) -> ControllerState:
+    """Controller state at t = 0 with α_i(0) = α_{i,d}(0) (51)."""
+    ini = sc.init
+    cs = ControllerState(
+        x_hat=ini.x_hat0,
+        alpha=jnp.zeros((sc.n - 1,), ini.x_hat0.dtype),
+        theta=ini.theta0,
+        beta=ini.beta0,
+        eps=ini.eps0,
+        omega=ini.omega0,
+        c_hat=ini.c0,
+    )
+    _, aux = controller.control(
+        sc.gains, sc.rules, cs, y, sc.reference.value(t), sc.reference.derivative(t), init=True
+    )
+    return cs.replace(alpha=aux.alpha)
+
+
+def _control_at(sc: Scenario, dyn: Dyn, t: Array) -> tuple[Array, controller.Aux]:
+    return controller.control(
+        sc.gains, sc.rules, dyn.ctrl, dyn.x[0], sc.reference.value(t), sc.reference.derivative(t)
+    )
+
+
+def _zero_integrals(dtype: Any) -> Integrals:
+    z = jnp.zeros((), dtype)
+    return Integrals(z, z, z, z, z, z, z, z)
+
+
+def init_state(sc: Scenario) -> SimState:
+    """Initial scan carry: plant at x0, F = 0, controller at ĉ(0) etc., buffer = history."""
+    dtype = sc.x0.dtype
+    t0 = jnp.zeros((), dtype)
+    n_dist = sc.plant.n_dist
+    dyn = Dyn(x=sc.x0, F=jnp.zeros((n_dist,), dtype), ctrl=_ctrl_init(sc, sc.x0[0], t0))
+    v0, _ = _control_at(sc, dyn, t0)
+    hp = sc.params.hysteresis
+    u0 = sc.init.phi0 - hp.c * v0  # φ(v(0)) = φ_0 (A11)
+    # history: delayed states constant = history; F(s) = s m(x_hist) for s < 0
+    hist = _signals(sc, sc.history, jnp.zeros((n_dist,), dtype))
+    slopes = jnp.concatenate(
+        [jnp.zeros((sc.plant.n_disc,), dtype), jnp.reshape(sc.plant.m(sc.params.coeffs, sc.history), (-1,))]
+    )
+    buf = delay.init_buffer(hist, history_length(sc), sc.config.dt, slopes)
+    return SimState(
+        k=jnp.zeros((), jnp.int32),
+        dyn=dyn,
+        u=u0,
+        v_prev=v0,
+        buf=buf,
+        acc=_zero_integrals(dtype),
+        diverged=jnp.zeros((), bool),
+        t_diverged=jnp.full((), jnp.inf, dtype),
+    )
+
+
+def _derivative(
+    sc: Scenario, a: Array, t: Array, frac: float, k: Array, buf: Array, node_sig: Array,
+    dyn: Dyn, u_ref: Array, v_ref: Array,
+) -> tuple[Dyn, tuple[Array, controller.Aux, Array]]:
+    """d(dyn)/dt at one RK stage; also returns (v, aux, u_stage)."""
+    plant, p, cfg = sc.plant, sc.params, sc.config
+    x, F = dyn.x, dyn.F
+    lag = _delays(sc, t) / cfg.dt
+    sig = delay.read(buf, k, lag, frac, node_sig, _signals(sc, x, F))
+    xd = sig[: plant.n_disc]
+    integrals = F - sig[plant.n_disc :]  # ∫_{t-d}^{t} m = F(t) - F(t-d)
+    y = x[0]
+    v, aux = _control_at(sc, dyn, t)
+    u = hysteresis.segment(u_ref, v_ref, v, p.hysteresis)  # exact backlash update, S-2
+    phi = hysteresis.output(u, v, p.hysteresis)
+    d = Dyn(
+        x=plants.rhs(plant, p, x, phi, xd, integrals),  # eq. (1) / (74)
+        F=jnp.reshape(plant.m(p.coeffs, x), (-1,)),
+        ctrl=controller.derivatives(sc.gains, dyn.ctrl, aux, y, v, sc.init.c0, a, cfg.projection),
+    )
+    return d, (v, aux, u)
+
+
+def _axpy(a: Any, x: Dyn, y: Dyn) -> Dyn:
+    return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
+
+
+def _all_finite(tree: Any) -> Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(tree)]))
+
+
+def _max_abs(tree: Any) -> Array:
+    return jnp.max(jnp.stack([jnp.max(jnp.abs(leaf)) for leaf in jax.tree.leaves(tree)]))
+
+
+def step(sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState) -> SimState:
+    """One RK4 step of the closed loop (pure).  ``a`` = 16 ς ε ||P||²; ``safe`` is a finite
+    state substituted once diverged (so no inf/NaN is ever computed on a frozen trajectory);
+    ``v_limit`` is M of the effort-penalty integral."""
+    cfg = sc.config
+    h = cfg.dt
+    dtype = s.dyn.x.dtype
+    k = s.k
+    t = k.astype(dtype) * h
+    dyn0 = jax.tree.map(lambda a_, b_: jnp.where(s.diverged, a_, b_), safe, s.dyn)
+    node_sig = _signals(sc, dyn0.x, dyn0.F)
+    buf = delay.write(s.buf, k, node_sig)  # write first, then read (PERF_NOTES 1)
+    deriv = functools.partial(_derivative, sc, a)
+    k1, (v_k, aux_k, u_k) = deriv(t, 0.0, k, buf, node_sig, dyn0, s.u, s.v_prev)
+    k2, _ = deriv(t + 0.5 * h, 0.5, k, buf, node_sig, _axpy(0.5 * h, k1, dyn0), u_k, v_k)
+    k3, _ = deriv(t + 0.5 * h, 0.5, k, buf, node_sig, _axpy(0.5 * h, k2, dyn0), u_k, v_k)
+    k4, _ = deriv(t + h, 1.0, k, buf, node_sig, _axpy(h, k3, dyn0), u_k, v_k)
+    new = jax.tree.map(
+        lambda y0, a1, a2, a3, a4: y0 + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4), dyn0, k1, k2, k3, k4
+    )
+    if cfg.projection:  # S-8: clamp ĉ <- max(ĉ, ĉ_min) after every step
+        new = new.replace(ctrl=new.ctrl.replace(c_hat=jnp.maximum(new.ctrl.c_hat, sc.gains.c_min)))
+    # cost integrals at node k (left-point rule)
+    z1 = aux_k.z[0]
+    late = t >= cfg.transient_time
+    dv = v_k - s.v_prev
+    acc = s.acc
+    excess = jnp.maximum(jnp.abs(v_k) - v_limit, 0.0)
+    acc_new = Integrals(
+        iz1=acc.iz1 + h * z1 * z1,
+        iz1_late=acc.iz1_late + jnp.where(late, h * z1 * z1, 0.0),
+        iv2=acc.iv2 + h * v_k * v_k,
+        idv2=acc.idv2 + dv * dv / h,
+        ipen=acc.ipen + h * excess * excess,
+        max_z1_late=jnp.where(late, jnp.maximum(acc.max_z1_late, jnp.abs(z1)), acc.max_z1_late),
+        max_v=jnp.maximum(acc.max_v, jnp.abs(v_k)),
+        max_v_late=jnp.where(late, jnp.maximum(acc.max_v_late, jnp.abs(v_k)), acc.max_v_late),
+    )
+    bound = cfg.divergence_bound
+    bad = (
+        ~_all_finite(new)
+        | ~jnp.isfinite(v_k)
+        | (_max_abs(new) > bound)
+        | (jnp.abs(v_k) > bound)
+        | (new.ctrl.c_hat <= 0)
+    )
+    now = bad & ~s.diverged
+    frozen = s.diverged | bad
+    keep = functools.partial(jnp.where, frozen)
+    return SimState(
+        k=k + 1,
+        dyn=jax.tree.map(keep, s.dyn, new),
+        u=keep(s.u, u_k),
+        v_prev=keep(s.v_prev, v_k),
+        buf=buf,
+        acc=jax.tree.map(keep, acc, acc_new),
+        diverged=frozen,
+        t_diverged=jnp.where(now, t + h, s.t_diverged),
+    )
+
+
+def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Array]:
+    """Node outputs at the carry's node k (the record of one grid point)."""
+    dtype = s.dyn.x.dtype
+    t = s.k.astype(dtype) * sc.config.dt
+    dyn = s.dyn
+    v, aux = _control_at(sc, dyn, t)
+    u = hysteresis.segment(s.u, s.v_prev, v, sc.params.hysteresis)
+    cs = dyn.ctrl
+    allf = {
+        "t": t,
+        "y": dyn.x[0],
+        "yr": sc.reference.value(t),
+        "z1": aux.z[0],
+        "x": dyn.x,
+        "x_hat": cs.x_hat,
+        "v": v,
+        "phi": hysteresis.output(u, v, sc.params.hysteresis),
+        "c_hat": cs.c_hat,
+        "beta1_hat": cs.beta,
+        "eps1_hat": cs.eps,
+        "theta_hat_norm": jnp.sqrt(jnp.sum(cs.theta**2, axis=-1)),
+        "z": aux.z,
+        "alpha": cs.alpha,
+        "omega_hat": cs.omega,
+        "valid": ~s.diverged,
+    }
+    out = {}
+    for f in fields:
+        val = allf[f]
+        if f not in ("t", "valid"):
+            val = jnp.nan_to_num(val, nan=0.0, posinf=bound_of(sc), neginf=-bound_of(sc))
+        out[f] = val
+    return out
+
+
+def bound_of(sc: Scenario) -> float:
+    return float(sc.config.divergence_bound)
+
+
+def simulate(
+    sc: Scenario,
+    record: Sequence[str] | None = RECORD_FIELDS,
+    v_limit: float | Array = 25.0,
+    checkpoint: bool = False,
+) -> Result:
+    """Run one closed loop (un-batched, pure, traceable: use under jit/vmap/grad).
+
+    record:     names of the fields to record every ``config.stride`` steps (see ``Result``);
+                ``None`` or ``()`` records nothing (cheapest; for costs and gradients).
+    v_limit:    M of the effort penalty integral (traced).
+    checkpoint: wrap each record interval in ``jax.checkpoint`` (nested scan) for reverse mode.
+
+    ``sc`` must already be validated (see :func:`rollout`).  Shapes: see :class:`Result`.
+    """
+    cfg: SimConfig = sc.config
+    fields = tuple(record or ())
+    bad = set(fields) - set(RECORD_FIELDS)
+    if bad:
+        raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(RECORD_FIELDS)}")
+    a = controller.c_law_gain(sc.gains)
+    s0 = init_state(sc)
+    safe = s0.dyn
+    v_limit = jnp.asarray(v_limit, sc.x0.dtype)
+    body = functools.partial(step, sc, a, safe, v_limit)
+
+    def inner(s: SimState, _: None) -> tuple[SimState, None]:
+        return body(s), None
+
+    def interval(s: SimState, _: None) -> tuple[SimState, dict[str, Array]]:
+        s, _ = jax.lax.scan(inner, s, None, length=cfg.stride)
+        return s, _observe(sc, s, fields)
+
+    if checkpoint:
+        interval = jax.checkpoint(interval)  # type: ignore[assignment]
+    n_int = cfg.steps // cfg.stride
+    s_final, recs = jax.lax.scan(interval, s0, None, length=n_int)
+    rec0 = _observe(sc, s0, fields)
+    recs = jax.tree.map(lambda r0, r: jnp.concatenate([r0[None], r], axis=0), rec0, recs)
+    return Result(diverged=s_final.diverged, t_diverged=s_final.t_diverged, integrals=s_final.acc, **recs)
+
+
+# ----------------------------------------------------------------------------------------------
+# public entry points
+# ----------------------------------------------------------------------------------------------
+
+
+def _prepare(sc: Scenario, dt: float | None, t_final: float | None, batched: bool) -> Scenario:
+    changes = {}
+    if dt is not None:
+        changes["dt"] = float(dt)
+    if t_final is not None:
+        changes["t_final"] = float(t_final)
+    for k, v in changes.items():
+        if not np.isfinite(v) or v <= 0:
+            raise ValueError(f"{k} must be a finite number > 0 (got {v!r})")
+    if changes:
+        sc = sc.with_config(**changes)
+    sc = as_float(sc)
+    b = batch_shape(sc)
+    if batched and len(b) != 1:
+        raise ValueError(f"rollout_batch needs scenarios stacked along one leading axis (got batch shape {b})")
+    if not batched and b:
+        raise ValueError(f"rollout takes one scenario (got batch shape {b}); use rollout_batch")
+    validate(sc, b)
+    return sc
+
+
+@functools.partial(jax.jit, static_argnames=("record",))
+def _simulate_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array) -> Result:
+    return simulate(sc, record, v_limit)
+
+
+@functools.partial(jax.jit, static_argnames=("record",))
+def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array) -> Result:
+    return jax.vmap(lambda s: simulate(s, record, v_limit))(sc)
+
+
+def rollout(
+    sc: Scenario,
+    dt: float | None = None,
+    t_final: float | None = None,
+    record: Sequence[str] = RECORD_FIELDS,
+    v_limit: float = 25.0,
+) -> Result:
+    """Validate and run one closed loop (jitted; cached across calls with equal static parts).
+
+    dt, t_final: override the scenario's step (s) and horizon (s).  Returns :class:`Result`.
+    """
+    sc = _prepare(sc, dt, t_final, batched=False)
+    return _simulate_jit(sc, tuple(record), jnp.asarray(v_limit, sc.x0.dtype))
+
+
+def rollout_batch(
+    batch: Scenario,
+    dt: float | None = None,
+    t_final: float | None = None,
+    record: Sequence[str] = RECORD_FIELDS,
+    v_limit: float = 25.0,
+) -> Result:
+    """Validate once and run a stacked batch (:func:`jaxdsc.stack`) in one vmapped, jitted scan.
+
+    Every Result field gains the leading batch axis.  New values of the same shapes reuse the
+    compiled program.
+    """
+    batch = _prepare(batch, dt, t_final, batched=True)
+    return _simulate_batch_jit(batch, tuple(record), jnp.asarray(v_limit, batch.x0.dtype))

@@ -21,3 +21,8 @@ __all__ = [
     "observer", "plants", "presets", "reference", "rollout", "rollout_batch", "scenario", "sim",
     "simulate", "stack", "step", "validate",
 ]
+
+# analysis and figures (metrics: NumPy only; plotting: Matplotlib, no pyplot state)
+from . import metrics, plotting  # noqa: E402
+
+__all__ += ["metrics", "plotting"]

@@ -71,7 +71,7 @@ def read(
     inside = q >= 0.0
     # inside the current step: interpolate node k -> stage value (frac > 0 whenever q >= 0 > -lag)
     w_in = jnp.where(frac > 0, jnp.clip(q, 0.0, None) / jnp.maximum(frac, 1e-12), 0.0)
-    val_in = node + w_in * (stage - node)
+    val_in = node * (1.0 - w_in) + stage * w_in  # exact at both ends (d = 0 returns the stage value)
     # in the past: between nodes k + j and k + j + 1
     qn = jnp.clip(q, -(length - 2), 0.0)
     j = jnp.floor(qn)

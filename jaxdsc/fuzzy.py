@@ -64,12 +64,15 @@ def log_weights(x: Array, rules: FuzzyRules) -> Array:
     """Log firing strengths up to an additive constant common to all rules.
 
     x: (..., d) input; returns (..., Q).
-    log w_l = sum_j [ -x_j^2/2 (1/s_l^2 - 1/s_1^2) + x_j a_l/s_l^2 - a_l^2/(2 s_l^2) ]
-    (the -x_j^2/(2 s_1^2) part is common to every rule and cancels in the normalisation).
+    log w_l = sum_j [ -x_j^2/2 (1/s_l^2 - 1/s_max^2) + x_j a_l/s_l^2 - a_l^2/(2 s_l^2) ]
+    (the -x_j^2/(2 s_max^2) part is common to every rule and cancels in the normalisation).
+    The reference is the *widest* rule, so the quadratic coefficient is <= 0 and exactly zero
+    for every rule of the largest width: for large |x| those rules are then compared through
+    their exact linear terms instead of through the rounding of a huge common x^2 term.
     """
     a = np.asarray(rules.centres, dtype=np.float64)
     s2 = np.asarray(rules.widths, dtype=np.float64) ** 2
-    quad = -0.5 * (1.0 / s2 - 1.0 / s2[0])  # exactly zero for equal widths
+    quad = -0.5 * (1.0 / s2 - 1.0 / np.max(s2))  # <= 0; exactly zero for the widest rules
     lin = a / s2
     const = -0.5 * a**2 / s2
     x = jnp.clip(x, -_X_CLIP, _X_CLIP)

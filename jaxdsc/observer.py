@@ -85,10 +85,20 @@ def design(
 
     With W = P K the condition (17) is, by a Schur complement on P P^T,
         [[Abar^T P + P Abar - D^T W^T - W D + rho I + Q, P], [P, -I]] < 0,  P > 0.
-    ``margin`` is the strictness of both inequalities; ``k_max`` optionally bounds ||W||_inf
-    (the LMI is feasible for arbitrarily large gains otherwise).  Minimises trace(P) so the
-    ĉ-law coefficient 16 ς ε ||P||^2 stays small.  Returns (P, K, report); raises
-    ``ValueError`` if the problem is infeasible and ``ImportError`` without cvxpy.
+    ``margin`` is the strictness of both inequalities.  Minimises trace(P) so the ĉ-law
+    coefficient 16 ς ε ||P||^2 stays small.
+
+    ``k_max`` bounds the observer gain, ``||K||_2 <= k_max``.  K = P^{-1} W is not linear in
+    the variables, so the convex sufficient condition ``P >= mu I`` and ``||W||_2 <= k_max mu``
+    (mu a further variable) is imposed: then ||K||_2 <= ||P^{-1}|| ||W||_2 <= k_max.  Without
+    ``k_max`` the minimum-trace solution drives P towards singularity and K to ~1e6 (the LMI is
+    feasible for arbitrarily large gains), which makes the closed loop very stiff.  Bounding W
+    alone does not bound K for the same reason.
+
+    ``solver`` defaults to CLARABEL when installed (an interior-point solver: the returned
+    point then satisfies ``margin``; SCS, cvxpy's fallback, may miss it by ~1e-6).  Returns
+    (P, K, report); raises ``ValueError`` if the problem is infeasible or unsolved and
+    ``ImportError`` without cvxpy.
     """
     try:
         import cvxpy as cp
@@ -107,10 +117,18 @@ def design(
     block = 0.5 * (block + block.T)
     cons = [P >> margin * np.eye(n), block << -margin * np.eye(2 * n)]
     if k_max is not None:
-        cons.append(cp.abs(W) <= k_max)
+        if not k_max > 0:
+            raise ValueError(f"observer.design: k_max must be > 0, got {k_max}")
+        mu = cp.Variable()
+        cons += [P >> mu * np.eye(n), cp.norm(W, 2) <= k_max * mu]
     prob = cp.Problem(cp.Minimize(cp.trace(P)), cons)
+    if solver is None and "CLARABEL" in cp.installed_solvers():
+        solver = "CLARABEL"
     kwargs = {"solver": solver} if solver else {}
-    prob.solve(**kwargs)
+    try:
+        prob.solve(**kwargs)
+    except cp.error.SolverError as e:
+        raise ValueError(f"observer.design: LMI (18) unsolved ({e})") from e
     if prob.status not in ("optimal", "optimal_inaccurate") or P.value is None:
         raise ValueError(f"observer.design: LMI (18) infeasible or unsolved (status {prob.status})")
     Pv = 0.5 * (P.value + P.value.T)

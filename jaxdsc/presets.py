@@ -20,7 +20,7 @@ PAPER_P = ((0.1046, -0.0692), (-0.0692, 0.0704))
 PAPER_K = (8.2356, 8.4658)
 PAPER_LMI = {"Q": ((0.02, 0.0), (0.0, 0.02)), "eps": 75.0, "L": (0.02, 0.02)}
 
-DEFAULT_DT = 5e-4  # chosen by the step-halving study (docs/numerics.md)
+DEFAULT_DT = 2.5e-4  # chosen by the step-halving study (docs/numerics.md)
 
 
 def paper_gains() -> Gains:
@@ -77,13 +77,17 @@ def yue2017(
 
 
 def third_order(dt: float = DEFAULT_DT, t_final: float = 20.0, record_dt: float = 0.01) -> Scenario:
-    """A third-order plant of class (1) (not from the paper) under the same controller design."""
+    """A third-order plant of class (1) (not from the paper) under the same controller design.
+
+    Gains were picked by a small grid search (tests/test_sim.py checks that it tracks); P is
+    illustrative (only ||P|| enters the ĉ law).
+    """
     f = jnp.asarray
     rules = paper_rules()
     q = rules.n_rules
     gains = Gains(
-        lam=f([40.0, 40.0, 40.0]),
-        tau=f([0.02, 0.02]),
+        lam=f([5.0, 5.0, 5.0]),
+        tau=f([0.05, 0.05]),
         gamma=f([1.0, 1.0, 1.0]),
         sigma_theta=f([0.1, 0.1, 0.1]),
         sigma_omega=f([0.1, 0.1]),
@@ -92,10 +96,10 @@ def third_order(dt: float = DEFAULT_DT, t_final: float = 20.0, record_dt: float 
         sigma_eps=f(0.2),
         kappa=f(0.1),
         ell=f(0.5),
-        varsigma=f(0.0005),
+        varsigma=f(5e-5),
         eps=f(75.0),
         P=f([[0.2, -0.1, 0.0], [-0.1, 0.2, -0.05], [0.0, -0.05, 0.1]]),
-        K=f([6.0, 12.0, 8.0]),
+        K=f([15.0, 75.0, 125.0]),  # observer poles at -5 (triple)
         c_min=f(0.5),
     )
     z = jnp.zeros

@@ -45,7 +45,7 @@ class SimConfig:
                  None means t_final / 2 (25 s on the paper's 50 s horizon).
     """
 
-    dt: float = 5e-4
+    dt: float = 2.5e-4
     t_final: float = 50.0
     record_dt: float = 0.01
     projection: bool = True

@@ -17,6 +17,7 @@ tuner and Monte Carlo are thin layers over it.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -331,13 +332,18 @@ def simulate(
     record: Sequence[str] | None = RECORD_FIELDS,
     v_limit: float | Array = 25.0,
     checkpoint: bool = False,
+    levels: int = 3,
 ) -> Result:
     """Run one closed loop (un-batched, pure, traceable: use under jit/vmap/grad).
 
     record:     names of the fields to record every ``config.stride`` steps (see ``Result``);
                 ``None`` or ``()`` records nothing (cheapest; for costs and gradients).
     v_limit:    M of the effort penalty integral (traced).
-    checkpoint: wrap each record interval in ``jax.checkpoint`` (nested scan) for reverse mode.
+    checkpoint: nested ``jax.checkpoint`` for reverse mode.  With nothing recorded the steps
+                run as a ``levels``-deep nest of scans, each level checkpointed, so the memory
+                of a gradient grows like levels * T^(1/levels) carries instead of T; with
+                records, each record interval is checkpointed.
+    levels:     nesting depth used when ``checkpoint`` and nothing is recorded (default 3).
 
     ``sc`` must already be validated (see :func:`rollout`).  Shapes: see :class:`Result`.
     """
@@ -359,6 +365,9 @@ def simulate(
         s, _ = jax.lax.scan(inner, s, None, length=cfg.stride)
         return s, _observe(sc, s, fields)
 
+    if checkpoint and not fields:
+        s_final = _nested_scan(body, s0, cfg.steps, levels)
+        return Result(diverged=s_final.diverged, t_diverged=s_final.t_diverged, integrals=s_final.acc)
     if checkpoint:
         interval = jax.checkpoint(interval)  # type: ignore[assignment]
     n_int = cfg.steps // cfg.stride
@@ -366,6 +375,20 @@ def simulate(
     rec0 = _observe(sc, s0, fields)
     recs = jax.tree.map(lambda r0, r: jnp.concatenate([r0[None], r], axis=0), rec0, recs)
     return Result(diverged=s_final.diverged, t_diverged=s_final.t_diverged, integrals=s_final.acc, **recs)
+
+
+def _nested_scan(f: Any, s: SimState, steps: int, levels: int) -> SimState:
+    """Apply ``f`` ``steps`` times as a ``levels``-deep nest of checkpointed scans."""
+    if steps <= 0:
+        return s
+    if levels <= 1 or steps <= 64:
+        return jax.lax.scan(lambda c, _: (f(c), None), s, None, length=steps)[0]
+    m = int(math.ceil(steps ** (1.0 / levels)))
+    inner = steps // m
+    rem = steps - m * inner
+    inner_fn = jax.checkpoint(lambda c: _nested_scan(f, c, inner, levels - 1))
+    s = jax.lax.scan(lambda c, _: (inner_fn(c), None), s, None, length=m)[0]
+    return _nested_scan(f, s, rem, levels - 1)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,18 +1,37 @@
 """Batched Monte Carlo robustness studies over one compiled closed-loop scan.
 
 An :class:`Uncertainty` says which scenario leaves vary and how; :func:`sample` draws a batch
-from one seed (sample ``i`` depends only on (seed, i), so chunked == unchunked); :func:`run`
-streams ``n`` samples through one jitted, vmapped (optionally sharded) simulation in chunks
-and returns per-sample metrics and summary statistics, for one or several gain sets on the
-same samples (common random numbers).
+from one seed; :func:`run` streams ``n`` samples through one jitted, vmapped (optionally
+sharded) simulation in fixed-size chunks and returns per-sample metrics and summary
+statistics, for one or several gain sets on the same samples (common random numbers).
+
+Reproducibility contract
+------------------------
+* The draw of path ``p`` for sample ``i`` depends only on ``(seed, p, i)`` (its key is
+  ``fold_in(fold_in(PRNGKey(seed), crc32(p)), i)``), so any chunking draws the same values and
+  adding or removing one uncertainty entry does not change the draws of the others.
+* Every chunk has the same shape (the last one is padded with copies of the last sample and
+  the padding is discarded), so one study compiles the simulation once per design-independent
+  shape, whatever ``n``.  Re-running with the same settings and the same chunk size gives
+  bit-identical metrics; a different chunk size changes only the batch width XLA vectorises
+  over (results agree to float rounding, ~1e-6 relative in float32).
+* ``shard=True`` splits each chunk over the local devices (``jax.sharding``: a 1-D ``Mesh``
+  named ``'batch'``, ``NamedSharding(mesh, P('batch'))`` on the sample axis, gains replicated);
+  it gives the same numbers as the unsharded run.
+* The accumulated state after each chunk is a flat dict of NumPy arrays (``on_chunk``) that
+  can be saved (``np.savez``) and handed back as ``state=`` to resume; a resumed study ends
+  with exactly the arrays of an uninterrupted one.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import itertools
 import json
 import math
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -22,19 +41,22 @@ import numpy as np
 
 from . import sim
 from .controller import Gains
-from .scenario import Scenario, as_float, check_delays, validate
+from .scenario import Scenario, as_float, validate
 
 Array = jax.Array
 
 METRICS = ("rms_z1", "rms_z1_late", "max_z1_late", "max_v", "int_v2", "diverged", "t_diverged")
+SUMMARY_METRICS = ("rms_z1", "rms_z1_late", "max_z1_late", "max_v", "int_v2")
+STATE_VERSION = 1
 
 
 @dataclasses.dataclass(frozen=True)
 class Dist:
     """One varied quantity.
 
-    kind:  'uniform' (a = low, b = high), 'normal' (a = mean, b = std, truncated at ±``clip``
-           std) or 'lognormal' (a = mu, b = sigma of the log; the factor exp(N(mu, sigma^2))).
+    kind:  'uniform' (a = low, b = high), 'normal' (a = mean, b = std; the standard normal is
+           clipped at ±``clip``) or 'lognormal' (a = mu, b = sigma of the log; the factor
+           exp(mu + sigma z), z clipped at ±``clip``).
     mode:  how the draw combines with the nominal value: 'scale' (nominal × draw),
            'offset' (nominal + draw) or 'absolute' (the draw replaces it).
     """
@@ -50,22 +72,32 @@ class Dist:
             raise ValueError(f"Dist.kind must be 'uniform', 'normal' or 'lognormal' (got {self.kind!r})")
         if self.mode not in ("scale", "offset", "absolute"):
             raise ValueError(f"Dist.mode must be 'scale', 'offset' or 'absolute' (got {self.mode!r})")
-        if not (math.isfinite(self.a) and math.isfinite(self.b)):
-            raise ValueError("Dist parameters must be finite")
+        for name in ("a", "b", "clip"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"Dist.{name} must be a finite number (got {v!r})")
         if self.kind == "uniform" and self.b < self.a:
             raise ValueError(f"uniform range has negative width: high {self.b} < low {self.a}")
-        if self.kind in ("normal", "lognormal") and self.b < 0:
-            raise ValueError(f"{self.kind} width (std/sigma) must be >= 0 (got {self.b})")
+        if self.kind == "normal" and self.b < 0:
+            raise ValueError(f"normal std must be >= 0 (got {self.b})")
+        if self.kind == "lognormal" and self.b < 0:
+            raise ValueError(f"lognormal sigma must be >= 0 (got {self.b})")
         if not self.clip > 0:
-            raise ValueError("Dist.clip must be > 0")
+            raise ValueError(f"Dist.clip must be > 0 (got {self.clip})")
+        lo, hi = self.support()
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ValueError(f"{self.kind} support [{lo}, {hi}] is not finite")
 
     def support(self) -> tuple[float, float]:
         """[lo, hi] of the draw."""
         if self.kind == "uniform":
-            return self.a, self.b
+            return float(self.a), float(self.b)
         if self.kind == "normal":
             return self.a - self.clip * self.b, self.a + self.clip * self.b
-        return math.exp(self.a - self.clip * self.b), math.exp(self.a + self.clip * self.b)
+        try:
+            return math.exp(self.a - self.clip * self.b), math.exp(self.a + self.clip * self.b)
+        except OverflowError:
+            return math.inf, math.inf
 
     def draw(self, key: Array, shape: tuple[int, ...], dtype: Any) -> Array:
         if self.kind == "uniform":
@@ -95,6 +127,39 @@ def lognormal(sigma: float, mu: float = 0.0, clip: float = 4.0) -> Dist:
     return Dist("lognormal", float(mu), float(sigma), "scale", clip)
 
 
+# friendly aliases accepted by Uncertainty.from_dict (JSON / TOML files)
+_ALIASES = {"uniform": {"low": "a", "high": "b"}, "normal": {"mean": "a", "std": "b"},
+            "lognormal": {"mu": "a", "sigma": "b"}}
+
+
+def _dist_from_mapping(path: str, spec: Mapping[str, Any]) -> Dist:
+    spec = dict(spec)
+    kind = spec.get("kind")
+    if kind not in _ALIASES:
+        raise ValueError(f"uncertainty entry {path!r}: 'kind' must be 'uniform', 'normal' or 'lognormal' "
+                         f"(got {kind!r})")
+    for alias, field in _ALIASES[kind].items():
+        if alias in spec:
+            if field in spec:
+                raise ValueError(f"uncertainty entry {path!r}: give either {alias!r} or {field!r}, not both")
+            spec[field] = spec.pop(alias)
+    if kind == "lognormal" and "a" not in spec:
+        spec["a"] = 0.0
+    allowed = {"kind", "a", "b", "mode", "clip"}
+    bad = set(spec) - allowed
+    if bad:
+        raise ValueError(f"uncertainty entry {path!r}: unknown key(s) {sorted(bad)}; allowed: "
+                         f"{sorted(allowed | set(_ALIASES[kind]))}")
+    missing = {"a", "b"} - set(spec)
+    if missing:
+        names = [k for k, v in _ALIASES[kind].items() if v in missing]
+        raise ValueError(f"uncertainty entry {path!r}: missing {names}")
+    try:
+        return Dist(**spec)
+    except ValueError as e:
+        raise ValueError(f"uncertainty entry {path!r}: {e}") from e
+
+
 def _get(tree: Any, path: str) -> Any:
     obj = tree
     for part in path.split("."):
@@ -102,7 +167,11 @@ def _get(tree: Any, path: str) -> Any:
             if part not in obj:
                 raise ValueError(f"uncertainty path {path!r}: no key {part!r} (keys: {sorted(obj)})")
             obj = obj[part]
-        elif dataclasses.is_dataclass(obj) and part in {f.name for f in dataclasses.fields(obj)}:
+        elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+            names = [f.name for f in dataclasses.fields(obj)]
+            if part not in names:
+                raise ValueError(f"uncertainty path {path!r}: {type(obj).__name__} has no field {part!r} "
+                                 f"(fields: {names})")
             obj = getattr(obj, part)
         else:
             raise ValueError(f"uncertainty path {path!r}: {type(obj).__name__} has no field {part!r}")
@@ -118,7 +187,13 @@ def _set(tree: Any, path: str, value: Any) -> Any:
     return tree.replace(**{head: value if not rest else _set(getattr(tree, head), rest, value)})
 
 
+def _path_id(path: str) -> int:
+    return zlib.crc32(path.encode()) & 0x7FFFFFFF
+
+
 _ALLOWED_ROOTS = ("params", "reference", "x0", "history", "init")
+_CONSTRAINED_ROOTS = ("params", "init")  # leaves with range constraints in scenario.validate
+MAX_CORNER_PATHS = 12
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,88 +209,170 @@ class Uncertainty:
 
     @staticmethod
     def from_dict(d: Mapping[str, Any]) -> Uncertainty:
-        """Build from ``{path: Dist | {'kind':..., 'a':..., 'b':..., 'mode':...}}`` (JSON-friendly)."""
+        """Build from ``{path: Dist | {'kind': ..., 'a': ..., 'b': ..., 'mode': ..., 'clip': ...}}``.
+
+        In the dict form the aliases ``low``/``high`` (uniform), ``mean``/``std`` (normal) and
+        ``mu``/``sigma`` (lognormal) may replace ``a``/``b``.
+        """
+        if not isinstance(d, Mapping):
+            raise ValueError(f"uncertainty spec must be a mapping of path -> distribution (got {type(d).__name__})")
         items = []
         for path, spec in d.items():
+            if not isinstance(path, str) or not path:
+                raise ValueError(f"uncertainty path must be a non-empty string (got {path!r})")
             if isinstance(spec, Dist):
                 items.append((path, spec))
             elif isinstance(spec, Mapping):
-                try:
-                    items.append((path, Dist(**spec)))
-                except TypeError as e:
-                    raise ValueError(f"uncertainty entry {path!r}: {e}") from e
+                items.append((path, _dist_from_mapping(path, spec)))
             else:
                 raise ValueError(f"uncertainty entry {path!r} must be a Dist or a dict")
         return Uncertainty(tuple(sorted(items)))
 
     @staticmethod
     def load(path: str) -> Uncertainty:
-        """Read a JSON or TOML file holding the ``from_dict`` mapping."""
+        """Read a JSON or TOML file holding the ``from_dict`` mapping (TOML: quote the dotted
+        paths, e.g. ``["params.hysteresis.c"]`` tables or ``"x0" = {kind = "uniform", ...}``)."""
         if str(path).endswith(".toml"):
             import tomllib
 
             with open(path, "rb") as f:
-                return Uncertainty.from_dict(tomllib.load(f))
-        with open(path) as f:
-            return Uncertainty.from_dict(json.load(f))
+                try:
+                    data = tomllib.load(f)
+                except tomllib.TOMLDecodeError as e:
+                    raise ValueError(f"{path}: invalid TOML: {e}") from e
+        else:
+            with open(path) as f:
+                try:
+                    data = json.load(f)
+                except json.JSONDecodeError as e:
+                    raise ValueError(f"{path}: invalid JSON: {e}") from e
+        return Uncertainty.from_dict(data)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         return {p: dataclasses.asdict(d) for p, d in self.dists}
 
+    @property
+    def paths(self) -> tuple[str, ...]:
+        return tuple(p for p, _ in self.dists)
+
+    def check_paths(self, sc: Scenario) -> None:
+        """Every path names an existing float array leaf of the scenario's data (not gains)."""
+        seen = set()
+        for path, dist in self.dists:
+            if not isinstance(dist, Dist):
+                raise ValueError(f"uncertainty entry {path!r} must be a Dist (got {type(dist).__name__})")
+            if path in seen:
+                raise ValueError(f"uncertainty path {path!r} is given more than once")
+            seen.add(path)
+            if path.split(".")[0] not in _ALLOWED_ROOTS:
+                raise ValueError(f"uncertainty path {path!r} must start with one of {_ALLOWED_ROOTS} "
+                                 "(gains are the design under test and are not varied)")
+            leaf = _get(sc, path)
+            if isinstance(leaf, Mapping) or dataclasses.is_dataclass(leaf):
+                raise ValueError(f"uncertainty path {path!r} names a group ({type(leaf).__name__}), not an array "
+                                 "leaf; name one of its fields")
+            try:
+                arr = np.asarray(leaf)
+            except Exception as e:  # noqa: BLE001
+                raise ValueError(f"uncertainty path {path!r} does not name an array leaf ({e})") from e
+            if not np.issubdtype(arr.dtype, np.number):
+                raise ValueError(f"uncertainty path {path!r} names a non-numeric leaf ({arr.dtype})")
+
     def validate(self, sc: Scenario) -> None:
         """Reject impossible specs: unknown paths, gains, and ranges whose extreme corners
-        violate the scenario's constraints (negative or too-long delays, c <= B1, ...)."""
-        for path, _ in self.dists:
-            if path.split(".")[0] not in _ALLOWED_ROOTS:
-                raise ValueError(f"uncertainty path {path!r} must start with one of {_ALLOWED_ROOTS}")
-            _get(sc, path)
-        if not self.dists:
+        violate the scenario's constraints (negative or too-long delays, c <= B1, ĉ_0 <= 0, ...).
+
+        The corners are the 2^P combinations of support ends of the P varied leaves under
+        ``params`` and ``init`` (the only ones with range constraints; every other leaf only has
+        to be finite, which a finite support guarantees).  Constraints that are affine in each
+        parameter (c - B1, a delay ``off + amp sin t``) reach their extremes at corners.  With
+        more than 12 such paths the corner check is skipped; every chunk of samples is still
+        checked before it is simulated (see :func:`run`).
+        """
+        self.check_paths(sc)
+        sc = as_float(sc)
+        cons = [(p, d) for p, d in self.dists if p.split(".")[0] in _CONSTRAINED_ROOTS]
+        if not cons or len(cons) > MAX_CORNER_PATHS:
             return
-        # corners of the support box (per path, the same corner for every element)
-        paths = [p for p, _ in self.dists]
-        if len(paths) > 12:
-            return  # too many corners; samples are still validated chunk by chunk
-        corners = []
-        for combo in itertools.product((0, 1), repeat=len(paths)):
+        bits = np.array(list(itertools.product((0, 1), repeat=len(cons))), np.int32)
+        dtype = jnp.result_type(float)
+
+        def corner(b: Array) -> Scenario:
             s = sc
-            for (path, dist), c in zip(self.dists, combo, strict=True):
-                nominal = jnp.asarray(_get(sc, path))
+            for j, (path, dist) in enumerate(cons):
+                nominal = jnp.asarray(_get(sc, path), dtype)
                 lo, hi = dist.support()
-                s = _set(s, path, dist.apply(nominal, jnp.full(nominal.shape, hi if c else lo, nominal.dtype)))
-            corners.append(s)
-        from .scenario import stack
+                val = jnp.where(b[j] == 1, jnp.asarray(hi, dtype), jnp.asarray(lo, dtype))
+                s = _set(s, path, dist.apply(nominal, jnp.broadcast_to(val, nominal.shape)))
+            return s
 
-        batch = as_float(stack(corners))
+        batch = jax.vmap(corner)(jnp.asarray(bits))
         try:
-            validate(batch, (len(corners),))
+            validate(batch, (len(bits),))
         except ValueError as e:
-            raise ValueError(f"uncertainty spec allows an invalid scenario at a corner of its ranges: {e}") from e
+            lo, hi = 0, len(bits)  # bisect to one failing corner, for the message
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                sub = jax.tree.map(lambda x, a=lo, b=mid: x[a:b], batch)
+                try:
+                    validate(sub, (mid - lo,))
+                except ValueError:
+                    hi = mid
+                else:
+                    lo = mid
+            vals = ", ".join(f"{p} = {_fmt(np.asarray(_get(batch, p))[lo])}" for p, _ in cons)
+            raise ValueError(f"uncertainty spec allows an invalid scenario at a corner of its ranges: {e} "
+                             f"(e.g. at {vals})") from e
 
 
-def sample(sc: Scenario, unc: Uncertainty, indices: Array, seed: int) -> Scenario:
-    """Scenarios for the given global sample indices (batch axis first).  Sample i depends only
-    on (seed, i, path), so any chunking draws the same values."""
-    base = jax.random.PRNGKey(seed)
+def _fmt(x: np.ndarray) -> str:
+    x = np.asarray(x)
+    return f"{float(x):.6g}" if x.ndim == 0 else "[" + ", ".join(f"{float(v):.6g}" for v in x.ravel()) + "]"
+
+
+@functools.partial(jax.jit, static_argnames=("unc",))
+def _sample_jit(sc: Scenario, base: Array, indices: Array, unc: Uncertainty) -> tuple[Scenario, dict[str, Array]]:
     dtype = jnp.result_type(float)
 
-    def one(i: Array) -> Scenario:
+    def one(i: Array) -> tuple[Scenario, dict[str, Array]]:
         s = sc
-        for j, (path, dist) in enumerate(unc.dists):
+        vals = {}
+        for path, dist in unc.dists:
             nominal = jnp.asarray(_get(sc, path), dtype)
-            key = jax.random.fold_in(jax.random.fold_in(base, j), i)
-            s = _set(s, path, dist.apply(nominal, dist.draw(key, nominal.shape, dtype)))
-        return s
+            key = jax.random.fold_in(jax.random.fold_in(base, _path_id(path)), i)
+            v = dist.apply(nominal, dist.draw(key, nominal.shape, dtype))
+            vals[path] = v
+            s = _set(s, path, v)
+        return s, vals
 
     return jax.vmap(one)(indices)
 
 
+def sample(
+    sc: Scenario, unc: Uncertainty, indices: Array, seed: int, return_params: bool = False
+) -> Scenario | tuple[Scenario, dict[str, Array]]:
+    """Scenarios for the given global sample indices (batch axis first).  Sample ``i`` depends
+    only on (seed, path, i), so any chunking draws the same values.
+
+    return_params: also return ``{path: values}`` with the sampled leaf values (after the
+    mode is applied), each of shape ``(len(indices),) + leaf shape``.
+    """
+    unc.check_paths(sc)
+    sc = as_float(sc)
+    base = jax.random.PRNGKey(int(seed))
+    batch, vals = _sample_jit(sc, base, jnp.asarray(indices, jnp.int32), unc)
+    return (batch, vals) if return_params else batch
+
+
 # ----------------------------------------------------------------------------------------------
-# per-sample metrics
+# per-sample metrics and summaries
 # ----------------------------------------------------------------------------------------------
 
 
 def metrics_from(res: sim.Result, cfg: Any) -> dict[str, Array]:
-    """Per-trajectory metrics from the step-grid integrals of a (batched) Result."""
+    """Per-trajectory metrics from the step-grid integrals of a (batched) Result.
+
+    A diverged trajectory keeps the integrals accumulated up to its divergence (finite)."""
     it = res.integrals
     T = cfg.t_final
     tr = cfg.transient_time
@@ -231,32 +388,41 @@ def metrics_from(res: sim.Result, cfg: Any) -> dict[str, Array]:
 
 
 def _wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval for k successes in n trials."""
     if n == 0:
         return float("nan"), float("nan")
     p = k / n
     den = 1 + z * z / n
     c = (p + z * z / (2 * n)) / den
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, c - h), min(1.0, c + h)
+    lo = 0.0 if k == 0 else max(0.0, c - h)
+    hi = 1.0 if k == n else min(1.0, c + h)
+    return lo, hi
 
 
 def summarize(metrics: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """mean and percentiles 5/50/95/99 of each metric over non-diverged samples, and the
-    divergence rate with a 95 % Wilson interval."""
+    """mean and percentiles 5/50/95/99 (NumPy's linear interpolation) and max of each metric
+    over the non-diverged samples (None if there are none), the divergence rate with a 95 %
+    Wilson interval, and min/median/max of the divergence time over the diverged samples."""
     div = np.asarray(metrics["diverged"], bool)
     n = int(div.size)
     k = int(div.sum())
     out: dict[str, Any] = {"n": n, "n_diverged": k, "divergence_rate": k / max(n, 1),
                            "divergence_rate_ci95": list(_wilson(k, n))}
     ok = ~div
-    for name in ("rms_z1", "rms_z1_late", "max_z1_late", "max_v", "int_v2"):
-        x = np.asarray(metrics[name], float)[ok]
+    for name in SUMMARY_METRICS:
+        x = np.asarray(metrics[name], np.float64)[ok]
         if x.size == 0:
             out[name] = None
             continue
         p = np.percentile(x, [5, 50, 95, 99])
         out[name] = {"mean": float(x.mean()), "p5": float(p[0]), "p50": float(p[1]), "p95": float(p[2]),
                      "p99": float(p[3]), "max": float(x.max())}
+    if "t_diverged" in metrics and k:
+        td = np.asarray(metrics["t_diverged"], np.float64)[div]
+        out["t_diverged"] = {"min": float(td.min()), "p50": float(np.median(td)), "max": float(td.max())}
+    else:
+        out["t_diverged"] = None
     return out
 
 
@@ -267,7 +433,18 @@ def summarize(metrics: Mapping[str, np.ndarray]) -> dict[str, Any]:
 
 @dataclasses.dataclass
 class Study:
-    """Result of :func:`run`: per-design metrics (arrays of length n), summaries, kept traces."""
+    """Result of :func:`run`.
+
+    labels:  design names, in order.
+    metrics: {label: {metric: (n,) array}} (see ``METRICS``).
+    summary: {label: :func:`summarize` dict}.
+    kept:    {label: {'worst': [(score, sample id, {field: (R,) record})...] (worst first; score
+             = rms_z1_late, inf if diverged), 'random': [(sample id, {field: record})...]}}.
+    params:  {path: (n,) + leaf shape} sampled values (``return_params=True``), else None.
+    records: {label: {field: (n, R)}} records of every sample (``record_all``), else {}.
+    t:       (R,) record times when anything was recorded, else None.
+    state:   the final accumulated state (the dict handed to ``on_chunk``).
+    """
 
     labels: list[str]
     metrics: dict[str, dict[str, np.ndarray]]
@@ -276,28 +453,147 @@ class Study:
     n: int
     seed: int
     chunk: int
+    params: dict[str, np.ndarray] | None = None
+    records: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    t: np.ndarray | None = None
+    state: dict[str, np.ndarray] | None = None
 
 
+def _simulate_chunk(batch: Scenario, gains: Gains, record: tuple[str, ...]) -> tuple[dict[str, Array], dict]:
+    res = jax.vmap(lambda s: sim.simulate(s.replace(gains=gains), record))(batch)
+    return metrics_from(res, batch.config), {f: getattr(res, f) for f in record}
 
 
-def _make_runner(record: tuple[str, ...], sharding: Any) -> Callable[..., Any]:
-    def run_chunk(sc: Scenario, gains: Gains) -> tuple[dict[str, Array], sim.Result]:
-        sc = sc.replace(gains=gains)
-        res = jax.vmap(lambda s: sim.simulate(s, record))(sc)
-        return metrics_from(res, sc.config), res
-
-    if sharding is None:
-        return jax.jit(run_chunk)
-    return jax.jit(run_chunk, in_shardings=(sharding, None))
+# One jitted program for every study: the cache is keyed by the static parts (plant, rules,
+# config, record fields), the chunk shape and the input shardings, never by the values.
+run_chunk = jax.jit(_simulate_chunk, static_argnames=("record",))
 
 
 def batch_sharding(n_devices: int | None = None) -> Any:
-    """NamedSharding that splits the leading (sample) axis over the local devices."""
+    """NamedSharding that splits the leading (sample) axis over the first ``n_devices`` local
+    devices (default: all) of a 1-D mesh with axis name ``'batch'``."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    devs = jax.devices()[: n_devices or len(jax.devices())]
-    mesh = Mesh(np.array(devs), ("batch",))
+    devs = jax.local_devices()
+    k = len(devs) if n_devices is None else int(n_devices)
+    if not 1 <= k <= len(devs):
+        raise ValueError(f"n_devices must be in [1, {len(devs)}] (got {n_devices})")
+    mesh = Mesh(np.array(devs[:k]), ("batch",))
     return NamedSharding(mesh, PartitionSpec("batch"))
+
+
+def _replicated(sharding: Any) -> Any:
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    return NamedSharding(sharding.mesh, PartitionSpec())
+
+
+@functools.partial(jax.jit, static_argnames=("plant", "steps", "dt"))
+def _delay_range(coeffs: Any, plant: Any, steps: int, dt: float) -> tuple[Array, Array]:
+    """Per-sample (min, max) over the step grid of every delay channel: (B, n_ch) each."""
+    blk = 1024
+    n_blk = steps // blk + 1
+
+    def delays(c: Any, t: Array) -> Array:
+        return jnp.concatenate([jnp.reshape(plant.discrete_delays(c, t), (-1,)),
+                                jnp.reshape(plant.distributed_delays(c, t), (-1,))])
+
+    def one(c: Any) -> tuple[Array, Array]:
+        n_ch = delays(c, jnp.zeros(())).shape[0]
+
+        def body(carry: tuple[Array, Array], i: Array) -> tuple[tuple[Array, Array], None]:
+            t = jnp.minimum(i * blk + jnp.arange(blk), steps).astype(jnp.result_type(float)) * dt
+            d = jax.vmap(lambda tt: delays(c, tt))(t)
+            return (jnp.minimum(carry[0], d.min(0)), jnp.maximum(carry[1], d.max(0))), None
+
+        init = (jnp.full((n_ch,), jnp.inf), jnp.full((n_ch,), -jnp.inf))
+        return jax.lax.scan(body, init, jnp.arange(n_blk))[0]
+
+    return jax.vmap(one)(coeffs)
+
+
+def _check_chunk(batch: Scenario, ids: np.ndarray) -> None:
+    """Range checks of scenario.validate on sampled values (vectorised; one compile per study).
+    ``ids``: global sample index of each row (for the message)."""
+    plant, cfg = batch.plant, batch.config
+
+    def bad_row(mask: np.ndarray) -> int:
+        return int(ids[int(np.flatnonzero(mask)[0])])
+
+    for root in ("params", "reference", "x0", "history", "init"):
+        for leaf in jax.tree.leaves(getattr(batch, root)):
+            a = np.asarray(leaf).reshape(len(ids), -1)
+            fin = np.all(np.isfinite(a), axis=1)
+            if not fin.all():
+                raise ValueError(f"sample {bad_row(~fin)}: a value under {root!r} is not finite")
+    hp = batch.params.hysteresis
+    alpha, c, b1 = (np.asarray(x).reshape(len(ids)) for x in (hp.alpha, hp.c, hp.B1))
+    for name, ok in (("params.hysteresis.alpha must be > 0", alpha > 0), ("params.hysteresis.c must be > 0", c > 0),
+                     ("params.hysteresis: c must be > B1 (eq. (12))", c > b1)):
+        if not ok.all():
+            j = int(np.flatnonzero(~ok)[0])
+            raise ValueError(f"sample {int(ids[j])}: {name} (alpha = {alpha[j]:.6g}, c = {c[j]:.6g}, "
+                             f"B1 = {b1[j]:.6g})")
+    c0 = np.asarray(batch.init.c0).reshape(len(ids))
+    if not (c0 > 0).all():
+        raise ValueError(f"sample {bad_row(~(c0 > 0))}: init.c0 (ĉ(0)) must be > 0")
+    if cfg.projection:
+        cmin = np.asarray(batch.gains.c_min).reshape(len(ids), -1)[:, 0]
+        if not (c0 >= cmin).all():
+            raise ValueError(f"sample {bad_row(~(c0 >= cmin))}: init.c0 (ĉ(0)) must be >= gains.c_min")
+    if plant.n_disc + plant.n_dist == 0:
+        return
+    lo, hi = (np.asarray(x) for x in _delay_range(batch.params.coeffs, plant, cfg.steps, float(cfg.dt)))
+    names = [f"discrete delay {j}" for j in range(plant.n_disc)] + [
+        f"distributed delay {k}" for k in range(plant.n_dist)]
+    for j, name in enumerate(names):
+        for ok, what in ((np.isfinite(lo[:, j]) & np.isfinite(hi[:, j]), "is not finite on the time grid"),
+                         (lo[:, j] >= 0, "goes negative on [0, t_final]"),
+                         (hi[:, j] <= plant.max_delay * (1 + 1e-6),
+                          f"is longer than the history buffer (plant.max_delay = {plant.max_delay} s)")):
+            if not ok.all():
+                r = int(np.flatnonzero(~ok)[0])
+                raise ValueError(f"sample {int(ids[r])}: {name} of plant {plant.name!r} {what} "
+                                 f"(range [{lo[r, j]:.4g}, {hi[r, j]:.4g}] s); allowed range "
+                                 f"[0, {plant.max_delay}] s")
+
+
+def _designs(sc: Scenario, gains: Any) -> dict[str, Gains]:
+    if gains is None:
+        return {"scenario": sc.gains}
+    if isinstance(gains, Gains):
+        return {"design": gains}
+    if isinstance(gains, Mapping):
+        d = dict(gains)
+    else:
+        d = {f"design{i}": g for i, g in enumerate(gains)}
+    if not d:
+        raise ValueError("gains: give at least one design")
+    for lab, g in d.items():
+        if not isinstance(lab, str) or not lab or "/" in lab:
+            raise ValueError(f"design label must be a non-empty string without '/' (got {lab!r})")
+        if not isinstance(g, Gains):
+            raise ValueError(f"design {lab!r}: expected Gains (got {type(g).__name__})")
+    return d
+
+
+def _digest(tree: Any, h: Any) -> None:
+    for leaf in jax.tree.leaves(tree):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+
+
+def study_key(sc: Scenario, designs: Mapping[str, Gains], uncertainty: Uncertainty, settings: Mapping) -> str:
+    """Fingerprint of everything that determines a study's numbers (for safe resuming)."""
+    h = hashlib.sha256()
+    h.update(json.dumps({"version": STATE_VERSION, "unc": uncertainty.to_dict(), "config": repr(sc.config),
+                         "plant": sc.plant.name, "rules": repr(sc.rules), "labels": list(designs),
+                         "x64": bool(jax.config.jax_enable_x64), **settings}, sort_keys=True).encode())
+    _digest(sc, h)
+    for g in designs.values():
+        _digest(g, h)
+    return h.hexdigest()
 
 
 def run(
@@ -312,81 +608,187 @@ def run(
     record: Sequence[str] = ("t", "z1", "v"),
     shard: bool = False,
     progress: Callable[[int, int], None] | None = None,
-    start_chunk: int = 0,
-    state: dict[str, Any] | None = None,
-    on_chunk: Callable[[int, dict[str, Any]], None] | None = None,
+    state: Mapping[str, np.ndarray] | None = None,
+    on_chunk: Callable[[int, dict[str, np.ndarray]], None] | None = None,
+    return_params: bool = False,
+    record_all: Sequence[str] = (),
 ) -> Study:
     """Evaluate ``n`` perturbed closed loops for each gain set, streamed in chunks.
 
-    gains: one :class:`Gains`, a list, or ``{label: Gains}``; None uses the scenario's.
-    chunk: samples per compiled call (the last chunk is padded, so shapes never change).
-    keep_worst / keep_random: keep the records (``record`` fields) of the k worst samples by
-    RMS z_1 after the transient, and of k samples drawn uniformly, per design.
-    shard: split each chunk over all local devices (``jax.sharding``); chunk must divide evenly.
-    start_chunk / state / on_chunk: resume support (see tuning/monte_carlo.py).
+    gains:        one :class:`Gains`, a list, or ``{label: Gains}``; None uses the scenario's.
+    chunk:        samples per compiled call (the last chunk is padded, so shapes never change and
+                  the simulation compiles once per study).
+    keep_worst / keep_random: keep the records (``record`` fields, on the scenario's record grid
+                  ``config.record_dt``) of the k worst samples by RMS z_1 after the transient
+                  (diverged ones first, ties by sample id) and of k samples drawn uniformly
+                  without replacement (from ``default_rng(seed + 1)``), per design.
+    record_all:   record these fields for *every* sample (``Study.records``, (n, R) per field;
+                  mind the memory: n × config.n_records values per field and design).
+    shard:        split each chunk over all local devices; ``chunk`` must be a multiple of the
+                  device count.
+    return_params: also return the sampled value of every uncertainty path (``Study.params``).
+    progress:     ``progress(chunks_done, n_chunks)`` after each chunk.
+    on_chunk:     ``on_chunk(chunks_done, state)`` after each chunk; ``state`` is a flat dict of
+                  NumPy arrays (save it with ``np.savez``).  An exception raised there stops the
+                  study (the state handed over is complete up to that chunk).
+    state:        a state from ``on_chunk`` (or ``Study.state``) to resume from; it must come
+                  from a study with the same settings (checked: ValueError otherwise).
+
+    Raises ValueError for invalid scenarios, specs that allow invalid samples (see
+    :meth:`Uncertainty.validate`) and bad arguments.
     """
-    if n <= 0 or chunk <= 0:
-        raise ValueError(f"n and chunk must be > 0 (got n={n}, chunk={chunk})")
-    if gains is None:
-        designs = {"scenario": sc.gains}
-    elif isinstance(gains, Gains):
-        designs = {"design": gains}
-    elif isinstance(gains, Mapping):
-        designs = dict(gains)
-    else:
-        designs = {f"design{i}": g for i, g in enumerate(gains)}
+    for name, v in (("n", n), ("chunk", chunk)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
+            raise ValueError(f"{name} must be an integer > 0 (got {v!r})")
+    for name, v in (("keep_worst", keep_worst), ("keep_random", keep_random)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"{name} must be an integer >= 0 (got {v!r})")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed must be an integer in [0, 2**32) (got {seed!r})")
+    n, chunk, seed = int(n), int(chunk), int(seed)
+    keep_worst, keep_random = min(int(keep_worst), n), min(int(keep_random), n)
+    designs = _designs(sc, gains)
     labels = list(designs)
     sc = as_float(sc)
     validate(sc)
+    gains_f = {}
+    for lab, g in designs.items():
+        g = as_float(g)
+        try:
+            validate(sc.replace(gains=g))
+        except ValueError as e:
+            raise ValueError(f"design {lab!r}: {e}") from e
+        gains_f[lab] = g
     uncertainty.validate(sc)
-    sharding = batch_sharding() if shard else None
-    if shard and chunk % len(jax.devices()) != 0:
-        raise ValueError(f"chunk ({chunk}) must be a multiple of the device count ({len(jax.devices())})")
-    need_rec = (keep_worst > 0 or keep_random > 0)
-    rec = tuple(record) if need_rec else ()
-    runner = _make_runner(rec, sharding)
+
+    need_rec = keep_worst > 0 or keep_random > 0
+    rec_keep = tuple(dict.fromkeys(record)) if need_rec else ()
+    rec_all = tuple(dict.fromkeys(record_all))
+    rec = tuple(dict.fromkeys(rec_keep + rec_all + (("t",) if (rec_keep or rec_all) else ())))
+    bad = set(rec) - set(sim.RECORD_FIELDS)
+    if bad:
+        raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(sim.RECORD_FIELDS)}")
+
+    sharding = None
+    if shard:
+        sharding = batch_sharding()
+        n_dev = sharding.mesh.size
+        if chunk % n_dev:
+            raise ValueError(f"chunk ({chunk}) must be a multiple of the local device count ({n_dev}) to shard")
+        gains_f = {lab: jax.device_put(g, _replicated(sharding)) for lab, g in gains_f.items()}
+
+    settings = {"n": n, "seed": seed, "chunk": chunk, "keep_worst": keep_worst, "keep_random": keep_random,
+                "record": list(rec_keep), "record_all": list(rec_all), "return_params": bool(return_params)}
+    key = study_key(sc, designs, uncertainty, settings)
     n_chunks = -(-n // chunk)
-    rng = np.random.default_rng(seed + 1)
-    random_ids = set(rng.choice(n, size=min(keep_random, n), replace=False).tolist()) if keep_random else set()
-    st = state or {"metrics": {lab: {m: [] for m in METRICS} for lab in labels},
-                   "worst": {lab: [] for lab in labels}, "random": {lab: [] for lab in labels}}
-    gains_f = {lab: as_float(g) for lab, g in designs.items()}
-    for ci in range(start_chunk, n_chunks):
+    if state is not None:
+        st = {k: np.array(v) for k, v in state.items()}
+        if str(st.get("study_key", "")) != key:
+            raise ValueError("state comes from a study with different settings (scenario, gains, uncertainty, "
+                             "n, seed, chunk, keep/record options); cannot resume from it")
+    else:
+        st = {"study_key": np.array(key), "next_chunk": np.array(0, np.int64)}
+    random_ids = np.sort(np.random.default_rng(seed + 1).choice(n, size=keep_random, replace=False)) \
+        if keep_random else np.zeros(0, np.int64)
+    st["random_ids"] = random_ids.astype(np.int64)
+    base = jax.random.PRNGKey(seed)
+
+    for ci in range(int(st["next_chunk"]), n_chunks):
         idx = np.arange(ci * chunk, (ci + 1) * chunk)
         real = idx < n
-        batch = sample(sc, uncertainty, jnp.asarray(np.minimum(idx, n - 1)), seed)
-        check_delays(batch, (chunk,))
+        ids = idx[real]
+        idx_c = np.minimum(idx, n - 1)
+        batch, vals = _sample_jit(sc, base, jnp.asarray(idx_c, jnp.int32), uncertainty)
+        _check_chunk(batch, idx_c)
+        if return_params:
+            for path, v in vals.items():
+                v = np.asarray(v)[real]
+                k = f"params/{path}"
+                if k not in st:
+                    st[k] = np.zeros((n,) + v.shape[1:], v.dtype)
+                st[k][ids] = v
+        if sharding is not None:
+            batch = jax.device_put(batch, sharding)
         for lab in labels:
-            g = jax.tree.map(lambda x: jnp.broadcast_to(x, (chunk,) + jnp.shape(x)), gains_f[lab])
-            m, res = runner(batch, g)
+            m, recs = run_chunk(batch, gains_f[lab], rec)
             m = {k: np.asarray(v)[real] for k, v in m.items()}
             for k in METRICS:
-                st["metrics"][lab][k].append(m[k])
-            if need_rec:
-                recs = {f: np.asarray(getattr(res, f))[real] for f in rec}
-                ids = idx[real]
-                score = np.where(m["diverged"], np.inf, m["rms_z1_late"])
-                for j in np.argsort(-score)[:keep_worst]:
-                    st["worst"][lab].append((float(score[j]), int(ids[j]), {f: recs[f][j] for f in rec}))
-                st["worst"][lab] = sorted(st["worst"][lab], key=lambda e: -e[0])[:keep_worst]
-                for j, gid in enumerate(ids):
-                    if int(gid) in random_ids:
-                        st["random"][lab].append((int(gid), {f: recs[f][j] for f in rec}))
+                sk = f"metrics/{lab}/{k}"
+                if sk not in st:
+                    st[sk] = np.zeros(n, m[k].dtype)
+                st[sk][ids] = m[k]
+            if not rec:
+                continue
+            recs = {f: np.asarray(v)[real] for f, v in recs.items()}
+            if "t" not in st:
+                st["t"] = recs["t"][0].copy()
+            for f in rec_all:
+                sk = f"all/{lab}/{f}"
+                if sk not in st:
+                    st[sk] = np.zeros((n,) + recs[f].shape[1:], recs[f].dtype)
+                st[sk][ids] = recs[f]
+            if keep_worst:
+                _merge_worst(st, lab, keep_worst, ids, m, recs, rec_keep)
+            if keep_random:
+                pos = np.searchsorted(random_ids, ids)
+                hit = (pos < keep_random) & (random_ids[np.minimum(pos, keep_random - 1)] == ids)
+                for f in rec_keep:
+                    sk = f"random/{lab}/{f}"
+                    if sk not in st:
+                        st[sk] = np.zeros((keep_random,) + recs[f].shape[1:], recs[f].dtype)
+                    st[sk][pos[hit]] = recs[f][hit]
+        st["next_chunk"] = np.array(ci + 1, np.int64)
         if on_chunk is not None:
-            on_chunk(ci, st)
+            on_chunk(ci + 1, st)
         if progress is not None:
             progress(ci + 1, n_chunks)
-    metrics = {lab: {k: np.concatenate(st["metrics"][lab][k]) if st["metrics"][lab][k] else np.zeros(0)
-                     for k in METRICS} for lab in labels}
+    return _study_from_state(st, labels, n, seed, chunk, rec_keep, rec_all, keep_worst, keep_random, return_params,
+                             uncertainty)
+
+
+def _merge_worst(st: dict, lab: str, k: int, ids: np.ndarray, m: dict, recs: dict, fields: tuple[str, ...]) -> None:
+    score = np.where(m["diverged"], np.inf, np.nan_to_num(np.asarray(m["rms_z1_late"], np.float64), nan=np.inf))
+    top = np.lexsort((ids, -score))[:k]
+    p = f"worst/{lab}/"
+    if p + "ids" in st:
+        score = np.concatenate([st[p + "score"], score[top]])
+        cid = np.concatenate([st[p + "ids"], ids[top]])
+        crec = {f: np.concatenate([st[p + f], recs[f][top]]) for f in fields}
+    else:
+        score, cid, crec = score[top], ids[top], {f: recs[f][top] for f in fields}
+    order = np.lexsort((cid, -score))[:k]
+    st[p + "score"] = score[order]
+    st[p + "ids"] = cid[order].astype(np.int64)
+    for f in fields:
+        st[p + f] = crec[f][order]
+
+
+def _study_from_state(st: dict, labels: list[str], n: int, seed: int, chunk: int, rec_keep: tuple[str, ...],
+                      rec_all: tuple[str, ...], keep_worst: int, keep_random: int, return_params: bool,
+                      unc: Uncertainty) -> Study:
+    metrics = {lab: {k: st[f"metrics/{lab}/{k}"].copy() for k in METRICS} for lab in labels}
     summary = {lab: summarize(metrics[lab]) for lab in labels}
-    kept = {lab: {"worst": st["worst"][lab], "random": sorted(st["random"][lab], key=lambda e: e[0])}
-            for lab in labels}
-    return Study(labels=labels, metrics=metrics, summary=summary, kept=kept, n=n, seed=seed, chunk=chunk)
+    kept: dict[str, dict[str, Any]] = {}
+    for lab in labels:
+        worst = []
+        if keep_worst:
+            p = f"worst/{lab}/"
+            worst = [(float(s), int(i), {f: st[p + f][j] for f in rec_keep})
+                     for j, (s, i) in enumerate(zip(st[p + "score"], st[p + "ids"], strict=True))]
+        rnd = []
+        if keep_random:
+            rnd = [(int(i), {f: st[f"random/{lab}/{f}"][j] for f in rec_keep}) for j, i in enumerate(st["random_ids"])]
+        kept[lab] = {"worst": worst, "random": rnd}
+    params = {p: st[f"params/{p}"].copy() for p in unc.paths} if return_params else None
+    records = {lab: {f: st[f"all/{lab}/{f}"] for f in rec_all} for lab in labels} if rec_all else {}
+    return Study(labels=labels, metrics=metrics, summary=summary, kept=kept, n=n, seed=seed, chunk=chunk,
+                 params=params, records=records, t=st.get("t"), state=st)
 
 
 def default_uncertainty() -> Uncertainty:
-    """A moderate study around the yue2017 preset: hysteresis ±20 %, delays ±20 % (offsets)
-    and ±25 % (amplitudes), plant coefficients ±20 %, initial state ±0.002."""
+    """A moderate study around the yue2017 preset: hysteresis ±20 %, delay offsets -20 %..0 and
+    amplitudes -25 %..0 (d11, d21; kept inside the 1.4 s history buffer) and ±25 % (d22 amplitude),
+    delayed-term coefficients ±20 %, initial state ±0.002 (offset)."""
     d: dict[str, Dist] = {
         "params.hysteresis.alpha": uniform(0.8, 1.2),
         "params.hysteresis.c": uniform(0.8, 1.2),

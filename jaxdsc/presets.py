@@ -4,6 +4,7 @@ diverges: S-8)."""
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from typing import Any
 
@@ -124,7 +125,12 @@ PRESETS: dict[str, Callable[..., Scenario]] = {"yue2017": yue2017, "third_order"
 def get(name: str, **kwargs: Any) -> Scenario:
     """Preset by name (``yue2017``, ``yue2017-literal``, ``third_order``)."""
     if name == "yue2017-literal":
-        return yue2017(literal=True, **kwargs)
+        name, kwargs = "yue2017", {"literal": True, **kwargs}
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; allowed: {sorted(PRESETS) + ['yue2017-literal']}")
-    return PRESETS[name](**kwargs)
+    fn = PRESETS[name]
+    allowed = set(inspect.signature(fn).parameters)
+    bad = set(kwargs) - allowed
+    if bad:
+        raise ValueError(f"preset {name!r}: unknown keyword argument(s) {sorted(bad)}; allowed: {sorted(allowed)}")
+    return fn(**kwargs)

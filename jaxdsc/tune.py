@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
@@ -164,6 +165,7 @@ class GainSpace:
 # ----------------------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=32)
 def batch_value_and_grad(
     space: GainSpace,
     mode: str = "reverse",
@@ -203,6 +205,7 @@ def batch_value_and_grad(
     return jax.jit(f)
 
 
+@functools.lru_cache(maxsize=32)
 def batch_cost(space: GainSpace) -> Callable[[dict[str, Array], Scenario, CostWeights], tuple[Array, dict]]:
     """Jitted ``f(u, batch, weights) -> (mean J, per-sample aux)`` (no gradient)."""
 

@@ -1,0 +1,784 @@
+#!/usr/bin/env python
+"""Robust gradient tuning of the controller's design gains over a batch of perturbed plants.
+
+    python tuning/optimize_gains.py [options]          (see --help)
+
+Pipeline
+--------
+1. Training batch: ``montecarlo.sample(preset, default_uncertainty(), arange(batch), seed)`` at
+   the training step/horizon (``--dt``, ``--horizon``).
+2. ``tune.optimize`` (Adam + clipping + warmup-cosine schedule + early stopping) from the
+   preset's (paper) gains; after every iteration the state is checkpointed and the log is
+   rewritten (both atomically), so ``--resume`` continues exactly where the run stopped.
+3. Evaluation of the paper gains and the tuned gains (the best iterate) on the training batch
+   and on a held-out batch (``--eval-batch`` plants drawn with seed + 1000, at the evaluation
+   step/horizon), optionally against ``tune.random_search`` with the same number of batch-cost
+   evaluations (``--baseline``); two figures from a nominal rollout; ``gains.json``.
+
+Files in ``--out DIR``: ``checkpoint.pkl``, ``log.jsonl``, ``gains.json``,
+``tracking_error.png``, ``control.png``.  Every file is written atomically (temporary file +
+``os.replace``).
+
+Resume semantics
+----------------
+``--resume`` refuses when a setting that defines the iterates differs from the checkpoint's
+(see ``TRAIN_KEYS``).  ``--iters`` may grow (it only says where to stop).  The learning-rate
+schedule's length is ``--schedule-iters``, fixed when the run starts (default: that run's
+``--iters``) and taken from the checkpoint on resume, so that a resumed run follows exactly the
+iterates of an uninterrupted one.  Evaluation settings (``--eval-*``, ``--baseline``) may change
+on resume: they only affect the final evaluation, which is redone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import functools
+import importlib.metadata
+import json
+import math
+import os
+import pickle
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PROG = "optimize_gains.py"
+FORMAT = 1
+CHECKPOINT = "checkpoint.pkl"
+LOG = "log.jsonl"
+GAINS_JSON = "gains.json"
+FIG_TRACKING = "tracking_error.png"
+FIG_CONTROL = "control.png"
+HELDOUT_SEED_OFFSET = 1000
+CLIP = 1.0  # global-norm gradient clipping of tune.make_optimizer
+RECORD = ("t", "z1", "v", "valid")
+
+# Settings that define the sequence of iterates: a resumed run must match them exactly.
+TRAIN_KEYS = ("preset", "batch", "horizon", "dt", "seed", "weights", "tune", "lr", "mode", "patience",
+              "schedule_iters", "clip", "heldout_seed_offset")
+
+# CLI option -> CostWeights field
+WEIGHT_OPTIONS = {"w_track": "track", "w_late": "late", "w_effort": "effort", "w_chatter": "chatter",
+                  "w_sat": "sat", "v_limit": "v_limit"}
+
+
+class SettingsError(Exception):
+    """A problem with the options or the checkpoint (exit status 2)."""
+
+
+# ----------------------------------------------------------------------------------------------
+# argument parsing
+# ----------------------------------------------------------------------------------------------
+
+
+def _positive_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(x) or x <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0 (got {text!r})")
+    return x
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(x) or x < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (got {text!r})")
+    return x
+
+
+def _positive_int(text: str) -> int:
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if x <= 0:
+        raise argparse.ArgumentTypeError(f"must be an integer > 0 (got {text!r})")
+    return x
+
+
+def _gain_names(text: str) -> tuple[str, ...]:
+    from jaxdsc.tune import DEFAULT_BOUNDS
+
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("give at least one gain name")
+    bad = [n for n in names if n not in DEFAULT_BOUNDS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"cannot tune {', '.join(bad)}; tunable gains: {', '.join(DEFAULT_BOUNDS)}")
+    # canonical order (that of DEFAULT_BOUNDS), duplicates dropped: the order has no meaning
+    return tuple(n for n in DEFAULT_BOUNDS if n in names)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from jaxdsc.presets import DEFAULT_DT, PRESETS
+    from jaxdsc.tune import DEFAULT_BOUNDS, DEFAULT_TUNED, CostWeights
+
+    w = CostWeights()
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description=(
+            "Tune the design gains of the adaptive fuzzy DSC controller by gradient descent (optax Adam) "
+            "on the mean closed-loop cost over a batch of perturbed plants "
+            "(jaxdsc.montecarlo.default_uncertainty), then compare the paper's and the tuned gains on the "
+            "training batch and on held-out perturbed plants."
+        ),
+        epilog=(
+            f"Files written into DIR (all atomically): {CHECKPOINT} (resumable state, after every iteration), "
+            f"{LOG} (one JSON row per iteration), {GAINS_JSON} (tuned and paper gains, costs before/after, "
+            f"settings, versions, timestamps, simulation counts), {FIG_TRACKING} and {FIG_CONTROL} (nominal "
+            "plant, eval horizon, paper vs tuned).  "
+            "Resuming: --resume continues from the checkpoint's iteration and refuses if a setting that "
+            "defines the iterates differs (preset, batch, horizon, dt, seed, weights, --tune, lr, mode, "
+            "patience, schedule-iters); --iters may grow; --eval-* and --baseline may change.  "
+            f"Example: python tuning/{PROG} --iters 40 --batch 8 --baseline --out runs/tune"
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    g = p.add_argument_group("problem")
+    presets = sorted(PRESETS) + ["yue2017-literal"]
+    g.add_argument("--preset", default="yue2017", choices=presets, help="scenario preset (jaxdsc.presets)")
+    g.add_argument("--batch", type=_positive_int, default=8, metavar="N",
+                   help="training sample size: perturbed plants drawn with --seed")
+    g.add_argument("--horizon", type=_positive_float, default=5.0, metavar="S",
+                   help="training horizon in seconds (a multiple of the 0.01 s record spacing)")
+    g.add_argument("--dt", type=_positive_float, default=5e-4, metavar="DT",
+                   help="training RK4 step in seconds (must divide 0.01 s)")
+    g.add_argument("--seed", type=int, default=0,
+                   help=f"seed of the training plants (held-out plants use seed + {HELDOUT_SEED_OFFSET}; "
+                        "the random-search baseline uses it too)")
+    g.add_argument("--tune", type=_gain_names, default=",".join(DEFAULT_TUNED), metavar="G[,G...]",
+                   help=f"comma-separated gains to tune; tunable: {','.join(DEFAULT_BOUNDS)}")
+
+    c = p.add_argument_group("cost weights (jaxdsc.tune.CostWeights; each term is O(1) for the paper's gains)")
+    c.add_argument("--w-track", type=_nonneg_float, default=float(w.track), metavar="W",
+                   help="weight of <z1^2>/z_ref^2 over the horizon")
+    c.add_argument("--w-late", type=_nonneg_float, default=float(w.late), metavar="W",
+                   help="weight of <z1^2>/z_ref^2 after the transient (second half of the horizon)")
+    c.add_argument("--w-effort", type=_nonneg_float, default=float(w.effort), metavar="W",
+                   help="weight of <v^2>/v_ref^2")
+    c.add_argument("--w-chatter", type=_nonneg_float, default=float(w.chatter), metavar="W",
+                   help="weight of <vdot^2>/vdot_ref^2 (chattering of the control)")
+    c.add_argument("--w-sat", type=_nonneg_float, default=float(w.sat), metavar="W",
+                   help="weight of <max(|v| - M, 0)^2> (saturation penalty)")
+    c.add_argument("--v-limit", type=_positive_float, default=float(w.v_limit), metavar="M",
+                   help="M of the saturation penalty (Assumption 4)")
+
+    o = p.add_argument_group("optimiser")
+    o.add_argument("--iters", type=_positive_int, default=40, metavar="N",
+                   help="stop after N gradient iterations (may grow on --resume)")
+    o.add_argument("--lr", type=_positive_float, default=0.05, help="peak learning rate (warmup-cosine schedule)")
+    o.add_argument("--schedule-iters", type=_positive_int, default=None, metavar="N",
+                   help="length of the learning-rate schedule (default: --iters of the run that starts; on "
+                        "--resume: the checkpoint's).  Fix it to extend a run later with a larger --iters and "
+                        "still follow the iterates of one uninterrupted run")
+    o.add_argument("--mode", choices=("reverse", "forward"), default="reverse",
+                   help="gradient mode: reverse (nested checkpointing) or forward (jacfwd; for a few gains)")
+    o.add_argument("--patience", type=_positive_int, default=20, metavar="N",
+                   help="early stop after N iterations without a 0.1%% improvement of the best batch cost")
+    o.add_argument("--baseline", action="store_true",
+                   help="also run tune.random_search with as many batch-cost evaluations as gradient iterations "
+                        "were run (simulation counts of both are recorded)")
+
+    e = p.add_argument_group("evaluation")
+    e.add_argument("--eval-horizon", type=_positive_float, default=50.0, metavar="S",
+                   help="horizon of the held-out evaluation and of the figures, seconds")
+    e.add_argument("--eval-dt", type=_positive_float, default=DEFAULT_DT, metavar="DT",
+                   help="RK4 step of the held-out evaluation and of the figures (the preset's default)")
+    e.add_argument("--eval-batch", type=_positive_int, default=16, metavar="N",
+                   help=f"held-out perturbed plants (drawn with seed + {HELDOUT_SEED_OFFSET})")
+
+    r = p.add_argument_group("output")
+    r.add_argument("--out", type=Path, default=Path("runs/tune"), metavar="DIR", help="output directory")
+    r.add_argument("--resume", action="store_true", help=f"continue from DIR/{CHECKPOINT}")
+    r.add_argument("--force", action="store_true",
+                   help=f"start afresh even though DIR/{CHECKPOINT} exists (it is overwritten)")
+    r.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress bar or status messages (errors and the final table are still printed)")
+    return p
+
+
+# ----------------------------------------------------------------------------------------------
+# small helpers
+# ----------------------------------------------------------------------------------------------
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def _py(x: Any) -> Any:
+    """JSON-friendly copy: numpy -> Python, non-finite floats -> None."""
+    if isinstance(x, dict):
+        return {str(k): _py(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_py(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, (str, bytes, bool, int)) or x is None:
+        return x
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, np.ndarray) or hasattr(x, "__array__"):  # numpy / jax arrays and scalars
+        a = np.asarray(x)
+        return _py(a.tolist()) if a.ndim else _py(a.item())
+    return x
+
+
+def _dumps(doc: Any, indent: int | None = None) -> str:
+    return json.dumps(_py(doc), indent=indent, allow_nan=False)
+
+
+def _versions() -> dict[str, str]:
+    import jax
+
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for pkg in ("jaxdsc", "jax", "jaxlib", "optax", "numpy", "matplotlib"):
+        try:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            out[pkg] = "unknown"
+    out["jax_backend"] = jax.default_backend()
+    out["float_dtype"] = str(np.dtype(jax.numpy.result_type(float)))
+    return out
+
+
+class Progress:
+    """tqdm bar if available (and not quiet), else one plain line per iteration."""
+
+    def __init__(self, total: int, initial: int, quiet: bool) -> None:
+        self.quiet = quiet
+        self.total = total
+        self.bar = None
+        self.t_last = time.perf_counter()
+        if quiet:
+            return
+        try:
+            from tqdm import tqdm
+        except ImportError:
+            return
+        self.bar = tqdm(total=total, initial=initial, desc="tuning", unit="it", file=sys.stderr,
+                        dynamic_ncols=True)
+
+    def update(self, row: dict[str, Any], best: float) -> None:
+        if self.quiet:
+            return
+        now = time.perf_counter()
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"cost={row['cost']:.4g} best={best:.4g}", refresh=False)
+            self.bar.update(1)
+        else:
+            print(f"iter {row['iter'] + 1}/{self.total}  cost {row['cost']:.6g}  best {best:.6g}  "
+                  f"|grad| {row['grad_norm']:.3g}  diverged {row['diverged_frac']:.0%}  "
+                  f"({now - self.t_last:.1f} s)", file=sys.stderr, flush=True)
+        self.t_last = now
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+# ----------------------------------------------------------------------------------------------
+# checkpoint
+# ----------------------------------------------------------------------------------------------
+
+
+def _np_tree(tree: Any) -> Any:
+    import jax
+
+    return jax.tree.map(np.asarray, tree)
+
+
+def state_to_payload(state: Any) -> dict[str, Any]:
+    """A TuneState with every array as numpy; the optax state as its list of leaves (rebuilt on
+    load from a fresh ``opt.init``, so the pickle holds no optax classes)."""
+    import jax
+
+    return {
+        "it": int(state.it),
+        "u": _np_tree(state.u),
+        "opt_leaves": [np.asarray(x) for x in jax.tree.leaves(state.opt_state)],
+        "best_u": _np_tree(state.best_u),
+        "best_cost": float(state.best_cost),
+        "stale": int(state.stale),
+        "history": [dict(r) for r in state.history],
+    }
+
+
+def state_from_payload(d: dict[str, Any], opt: Any) -> Any:
+    import jax
+    import jax.numpy as jnp
+
+    from jaxdsc.tune import TuneState
+
+    u = {k: jnp.asarray(v) for k, v in d["u"].items()}
+    template = opt.init(u)
+    leaves_t, treedef = jax.tree.flatten(template)
+    leaves = d["opt_leaves"]
+    if len(leaves) != len(leaves_t) or any(
+        np.shape(a) != np.shape(b) or np.asarray(a).dtype != np.asarray(b).dtype for a, b in zip(leaves, leaves_t,
+                                                                                                  strict=True)
+    ):
+        raise SettingsError("the checkpoint's optimiser state does not fit this optimiser (different optax?)")
+    return TuneState(
+        it=int(d["it"]),
+        u=u,
+        opt_state=jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves]),
+        best_u={k: jnp.asarray(v) for k, v in d["best_u"].items()},
+        best_cost=float(d["best_cost"]),
+        stale=int(d["stale"]),
+        history=[dict(r) for r in d["history"]],
+    )
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as f:
+            ck = pickle.load(f)
+    except FileNotFoundError:
+        raise SettingsError(f"--resume: no checkpoint at {path}") from None
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError) as e:
+        raise SettingsError(f"cannot read the checkpoint {path}: {e}") from e
+    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
+        raise SettingsError(f"{path} is not a checkpoint of this script (format {FORMAT})")
+    return ck
+
+
+def save_checkpoint(path: Path, ck: dict[str, Any]) -> None:
+    from jaxdsc._io import atomic_write_bytes
+
+    atomic_write_bytes(path, pickle.dumps(ck, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def write_log(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    """Rewrite the whole log atomically (so a resumed run never duplicates a row)."""
+    from jaxdsc._io import atomic_write_text
+
+    atomic_write_text(path, "".join(_dumps(r) + "\n" for r in rows))
+
+
+def settings_diff(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    out = []
+    for k in TRAIN_KEYS:
+        if saved.get(k) != now.get(k):
+            out.append(f"{k}: checkpoint {saved.get(k)!r}, now {now.get(k)!r}")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation and figures
+# ----------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=16)
+def _cost_fn(space: Any) -> Any:
+    """One jitted batch-cost function per gain space (reused across main() calls)."""
+    from jaxdsc import tune
+
+    return tune.batch_cost(space)
+
+
+def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
+    """Mean cost and its terms, RMS z1 (mean, max), max |v| (max), diverged count over a batch."""
+    j, aux = _cost_fn(space)(u, batch, weights)
+    aux = {k: np.asarray(v) for k, v in aux.items()}
+    out: dict[str, Any] = {"cost": float(j)}
+    for k in ("track", "late", "effort", "chatter", "sat"):
+        out[k] = float(np.mean(aux[k]))
+    out["rms_z1"] = float(np.mean(aux["rms_z1"]))
+    out["rms_z1_max"] = float(np.max(aux["rms_z1"]))
+    out["max_v"] = float(np.max(aux["max_v"]))
+    out["n_diverged"] = int(np.sum(aux["diverged"]))
+    out["n"] = int(aux["cost"].shape[0])
+    out["cost_per_sample"] = aux["cost"].tolist()
+    return out
+
+
+def nominal_rollout(sc: Any, gains: Any, v_limit: float) -> Any:
+    import jax
+
+    from jaxdsc import sim
+
+    res = sim.rollout(sc.replace(gains=gains), record=RECORD, v_limit=v_limit)
+    return jax.tree.map(lambda x: None if x is None else np.asarray(x), res)
+
+
+def nominal_stats(res: Any) -> dict[str, Any]:
+    valid = np.asarray(res.valid, bool)
+    z1 = np.asarray(res.z1, float)[valid]
+    return {
+        "rms_z1": float(np.sqrt(np.mean(z1**2))) if z1.size else None,
+        "rms_z1_exact": float(np.sqrt(np.asarray(res.integrals.iz1) / float(np.asarray(res.t)[-1]))),
+        "max_abs_z1": float(np.max(np.abs(z1))) if z1.size else None,
+        "max_v": float(np.asarray(res.integrals.max_v)),
+        "diverged": bool(np.asarray(res.diverged)),
+        "t_diverged": float(np.asarray(res.t_diverged)),
+    }
+
+
+def _masked(res: Any, field: str) -> np.ndarray:
+    y = np.asarray(getattr(res, field), float)
+    return np.where(np.asarray(res.valid, bool), y, np.nan)
+
+
+def plot_compare(runs: dict[str, Any], field: str, path: Path, title: str, ylabel: str,
+                 v_limit: float | None = None) -> Path:
+    """Two panels: the signal of each design, and its magnitude on a log axis."""
+    from matplotlib.figure import Figure
+
+    from jaxdsc._io import atomic_open
+
+    styles = {"paper": {"color": "C0", "lw": 0.7}, "tuned": {"color": "C3", "lw": 0.7},
+              "baseline": {"color": "C2", "lw": 0.6, "ls": "--"}}
+    fig = Figure(figsize=(9.0, 6.0), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    for label, res in runs.items():
+        t = np.asarray(res.t, float)
+        y = _masked(res, field)
+        st = styles.get(label, {"lw": 0.7})
+        ax1.plot(t, y, label=label, **st)
+        ax2.semilogy(t, np.maximum(np.abs(y), 1e-12), label=label, **st)
+        if bool(np.asarray(res.diverged)) and math.isfinite(float(np.asarray(res.t_diverged))):
+            for ax in (ax1, ax2):
+                ax.axvline(float(np.asarray(res.t_diverged)), color=st.get("color", "k"), ls=":", lw=1.0)
+    if v_limit is not None:
+        for s in (-1, 1):
+            ax1.axhline(s * v_limit, color="0.4", ls="--", lw=0.6)
+        ax2.axhline(v_limit, color="0.4", ls="--", lw=0.6, label=f"M = {v_limit:g}")
+    ax1.set_ylabel(ylabel)
+    ax2.set_ylabel(f"|{ylabel}|")
+    ax2.set_xlabel("Time (s)")
+    for ax in (ax1, ax2):
+        ax.grid(True, lw=0.3, alpha=0.5)
+        ax.legend(loc="upper right", fontsize=8)
+    ax1.set_title(title, fontsize=10)
+    with atomic_open(path) as f:
+        fig.savefig(f, format="png", dpi=120)
+    return path
+
+
+def format_table(rows: list[tuple[str, str, dict[str, Any]]]) -> str:
+    head = f"{'data':<10} {'gains':<9} {'cost':>11} {'RMS z1':>11} {'max|v|':>10} {'chatter':>10} {'diverged':>9}"
+    lines = [head, "-" * len(head)]
+    def f(m: dict[str, Any], k: str) -> str:
+        v = m.get(k)
+        return "n/a" if v is None else format(v, ".4g")
+
+    for data, label, m in rows:
+        div = f"{m['n_diverged']}/{m['n']}" if "n" in m else ("yes" if m.get("diverged") else "no")
+        lines.append(f"{data:<10} {label:<9} {f(m, 'cost'):>11} {f(m, 'rms_z1'):>11} {f(m, 'max_v'):>10} "
+                     f"{f(m, 'chatter'):>10} {div:>9}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# main
+# ----------------------------------------------------------------------------------------------
+
+
+def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "preset": args.preset,
+        "batch": args.batch,
+        "horizon": args.horizon,
+        "dt": args.dt,
+        "seed": args.seed,
+        "weights": {WEIGHT_OPTIONS[k]: float(getattr(args, k)) for k in WEIGHT_OPTIONS},
+        "tune": list(args.tune),
+        "lr": args.lr,
+        "mode": args.mode,
+        "patience": args.patience,
+        "schedule_iters": args.schedule_iters,
+        "clip": CLIP,
+        "heldout_seed_offset": HELDOUT_SEED_OFFSET,
+    }
+
+
+def _scenario(name: str, dt: float, t_final: float, what: str) -> Any:
+    from jaxdsc import presets, scenario
+
+    try:
+        sc = presets.get(name, dt=dt, t_final=t_final)
+        scenario.validate_config(sc.config)
+    except ValueError as e:
+        raise SettingsError(f"{what}: {e}") from e
+    return scenario.as_float(sc)
+
+
+def _sample(sc: Any, n: int, seed: int, what: str) -> Any:
+    import jax.numpy as jnp
+
+    from jaxdsc import montecarlo, scenario
+
+    unc = montecarlo.default_uncertainty()
+    try:
+        unc.validate(sc)
+        batch = montecarlo.sample(sc, unc, jnp.arange(n), seed)
+        scenario.validate(batch, (n,))
+    except ValueError as e:
+        raise SettingsError(f"{what}: {e}") from e
+    return batch
+
+
+def run(args: argparse.Namespace) -> int:
+    from jaxdsc import tune
+    from jaxdsc._io import atomic_write_text
+
+    def say(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    session_start = _now()
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        raise SettingsError(f"--out {out} exists and is not a directory")
+    ck_path = out / CHECKPOINT
+    settings = _train_settings(args)
+
+    # ---- checkpoint / settings ------------------------------------------------------------
+    ck: dict[str, Any] | None = None
+    if args.resume:
+        ck = load_checkpoint(ck_path)
+        saved = ck["settings"]
+        if settings["schedule_iters"] is None:
+            settings["schedule_iters"] = saved.get("schedule_iters")
+        diff = settings_diff(saved, settings)
+        if diff:
+            raise SettingsError("--resume: settings differ from the checkpoint's:\n  " + "\n  ".join(diff)
+                                + "\n(start a new run with another --out, or --force to overwrite)")
+        if ck["state"]["it"] > args.iters:
+            raise SettingsError(f"--resume: the checkpoint is at iteration {ck['state']['it']}, "
+                                f"beyond --iters {args.iters}")
+    else:
+        if ck_path.exists() and not args.force:
+            raise SettingsError(f"{ck_path} exists: pass --resume to continue that run, or --force to start afresh")
+        if settings["schedule_iters"] is None:
+            settings["schedule_iters"] = args.iters
+
+    space = tune.GainSpace(names=tuple(settings["tune"]))
+    weights = tune.CostWeights(**settings["weights"])
+    train_sc = _scenario(args.preset, args.dt, args.horizon, "training scenario")
+    base_gains = train_sc.gains
+    try:
+        u0 = space.to_unconstrained(base_gains)
+    except ValueError as e:
+        raise SettingsError(str(e)) from e
+    opt = tune.make_optimizer(lr=args.lr, iters=settings["schedule_iters"], clip=CLIP)
+
+    say(f"training batch: {args.batch} perturbed '{args.preset}' plants (seed {args.seed}), "
+        f"horizon {args.horizon:g} s, dt {args.dt:g} s ({train_sc.config.steps} RK4 steps)")
+    train = _sample(train_sc, args.batch, args.seed, "training batch")
+
+    if ck is not None:
+        state = state_from_payload(ck["state"], opt)
+        log_rows = list(ck["log"])[: state.it]
+        meta = dict(ck["meta"])
+        meta["sessions"] = list(meta.get("sessions", [])) + [{"start": session_start, "from_iter": state.it}]
+        say(f"resuming {ck_path} at iteration {state.it} (best cost {state.best_cost:.6g})")
+    else:
+        state = tune.init_state(space, base_gains, opt)
+        log_rows = []
+        meta = {"started": session_start, "train_wall_s": 0.0, "sessions": [{"start": session_start, "from_iter": 0}]}
+    out.mkdir(parents=True, exist_ok=True)
+
+    # ---- optimisation -----------------------------------------------------------------------
+    session_it0 = state.it
+    t_session = time.perf_counter()
+    wall0 = float(meta["train_wall_s"])
+    evaluated = {"u": state.u}  # the iterate whose cost the next row reports
+    iter_walls: list[float] = []
+    progress = Progress(args.iters, state.it, args.quiet)
+    t_iter = [time.perf_counter()]
+
+    def checkpoint(st: Any, row: dict[str, Any]) -> None:
+        now = time.perf_counter()
+        iter_walls.append(now - t_iter[0])
+        t_iter[0] = now
+        g = space.to_gains(evaluated["u"], base_gains)
+        evaluated["u"] = st.u
+        meta["train_wall_s"] = wall0 + (now - t_session)
+        log_rows.append(dict(row, best_cost=st.best_cost, stale=st.stale, wall_s=round(iter_walls[-1], 4),
+                             time=_now(), gains={n: np.asarray(getattr(g, n)).tolist() for n in space.names}))
+        save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": state_to_payload(st),
+                                  "log": log_rows, "meta": meta})
+        write_log(out / LOG, log_rows)
+        progress.update(row, st.best_cost)
+
+    if state.it == 0 and not log_rows:
+        # a checkpoint before the first iteration, so that --resume works from the very start
+        save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": state_to_payload(state),
+                                  "log": log_rows, "meta": meta})
+    write_log(out / LOG, log_rows)
+    if state.it < args.iters and state.stale < args.patience:
+        say(f"optimising {', '.join(space.names)} ({args.mode} mode), iterations {state.it + 1}..{args.iters}; "
+            "the first one includes compilation")
+    try:
+        state = tune.optimize(space, train, weights, args.iters, opt, state, patience=args.patience,
+                              mode=args.mode, callback=checkpoint)
+    except KeyboardInterrupt:
+        progress.close()
+        print(f"\ninterrupted; {ck_path} holds iteration {len(log_rows)} — rerun with --resume to continue",
+              file=sys.stderr)
+        return 130
+    progress.close()
+    stopped = "patience" if state.stale >= args.patience else "iters"
+    n_iter = state.it
+    session_iters = n_iter - session_it0
+    if not state.history:
+        raise SettingsError("no iteration was run")
+    costs = [r["cost"] for r in state.history]
+    best_iter = int(np.argmin(costs))
+    tuned_u = state.best_u
+    tuned_gains = space.to_gains(tuned_u, base_gains)
+    say(f"optimisation done: {n_iter} iterations (stopped by {stopped}); best training cost "
+        f"{state.best_cost:.6g} at iteration {best_iter} (paper gains: {costs[0]:.6g})")
+
+    # ---- baseline ---------------------------------------------------------------------------
+    baseline = None
+    t0 = time.perf_counter()
+    if args.baseline:
+        say(f"random-search baseline: {n_iter} batch-cost evaluations ...")
+        rs_u, rs_trace = tune.random_search(space, train, weights, base_gains, n_evals=n_iter, seed=args.seed)
+        baseline = {"u": rs_u, "trace": [float(x) for x in rs_trace], "gains": space.to_gains(rs_u, base_gains)}
+    baseline_wall = time.perf_counter() - t0
+
+    # ---- evaluation -------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    say(f"evaluating on the training batch and on {args.eval_batch} held-out plants "
+        f"(seed {args.seed + HELDOUT_SEED_OFFSET}, horizon {args.eval_horizon:g} s, dt {args.eval_dt:g} s) ...")
+    eval_sc = _scenario(args.preset, args.eval_dt, args.eval_horizon, "evaluation scenario")
+    heldout = _sample(eval_sc, args.eval_batch, args.seed + HELDOUT_SEED_OFFSET, "held-out batch")
+    designs = {"paper": u0, "tuned": tuned_u}
+    if baseline is not None:
+        designs["baseline"] = baseline["u"]
+    results: dict[str, dict[str, Any]] = {"train": {}, "heldout": {}}
+    for label, u in designs.items():
+        results["train"][label] = evaluate(space, u, train, weights)
+        results["heldout"][label] = evaluate(space, u, heldout, weights)
+    gains_of = {"paper": base_gains, "tuned": tuned_gains}
+    if baseline is not None:
+        gains_of["baseline"] = baseline["gains"]
+    nominal_runs = {label: nominal_rollout(eval_sc, g, float(weights.v_limit)) for label, g in gains_of.items()}
+    nominal = {label: nominal_stats(r) for label, r in nominal_runs.items()}
+    eval_wall = time.perf_counter() - t0
+
+    title = (f"{args.preset}, nominal plant, dt = {args.eval_dt:g} s, T = {args.eval_horizon:g} s: "
+             f"paper vs tuned gains")
+    figs = [
+        plot_compare({k: nominal_runs[k] for k in ("paper", "tuned")}, "z1", out / FIG_TRACKING,
+                     f"Tracking error $z_1$ — {title}", "$z_1$"),
+        plot_compare({k: nominal_runs[k] for k in ("paper", "tuned")}, "v", out / FIG_CONTROL,
+                     f"Control $v$ — {title}", "$v$", v_limit=float(weights.v_limit)),
+    ]
+
+    # ---- simulation counts ------------------------------------------------------------------
+    grad_sims_per_sample = 1 if args.mode == "reverse" else 2
+    walls_warm = iter_walls[1:] if len(iter_walls) > 1 else iter_walls
+    sims = {
+        "unit": "one closed-loop simulation of one plant over the training horizon "
+                f"({train_sc.config.steps} RK4 steps) unless stated",
+        "gradient": {
+            "iterations": n_iter,
+            "iterations_this_session": session_iters,
+            "simulations": n_iter * args.batch * grad_sims_per_sample,
+            "kind": ("each a forward pass plus a reverse (adjoint) pass; with nested checkpointing the reverse "
+                     "pass also recomputes forward segments, so one is several times a forward-only simulation"
+                     if args.mode == "reverse" else
+                     f"per plant and iteration: one forward-only simulation for the value and one forward-mode "
+                     f"simulation carrying {sum(int(np.size(v)) for v in u0.values())} tangents (jacfwd)"),
+            "wall_s_per_iteration_median": float(np.median(walls_warm)) if walls_warm else None,
+        },
+        "evaluation": {
+            "train": len(designs) * args.batch,
+            "heldout": len(designs) * args.eval_batch,
+            "heldout_unit": f"{eval_sc.config.steps} RK4 steps",
+            "nominal_rollouts": len(nominal_runs),
+            "kind": "forward-only",
+        },
+        "wall_s": {"train_total": round(float(meta["train_wall_s"]), 3), "baseline": round(baseline_wall, 3),
+                   "evaluation": round(eval_wall, 3)},
+    }
+    if baseline is not None:
+        sims["baseline"] = {
+            "batch_cost_evaluations": len(baseline["trace"]),
+            "simulations": len(baseline["trace"]) * args.batch,
+            "kind": "forward-only (one of them is the paper gains, the starting point)",
+            "wall_s_per_evaluation": round(baseline_wall / max(1, len(baseline["trace"])), 4),
+        }
+
+    # ---- gains.json ---------------------------------------------------------------------------
+    all_settings = dict(settings, iters=args.iters, eval_horizon=args.eval_horizon, eval_dt=args.eval_dt,
+                        eval_batch=args.eval_batch, eval_seed=args.seed + HELDOUT_SEED_OFFSET,
+                        baseline=args.baseline, uncertainty=_uncertainty_dict(), out=str(out),
+                        bounds={n: list(space.bound(n)) for n in space.names})
+    doc = {
+        "format": FORMAT,
+        "preset": args.preset,
+        "tuned_names": list(space.names),
+        "tuned": tune.gains_to_dict(tuned_gains),
+        "paper": tune.gains_to_dict(base_gains),
+        "baseline": tune.gains_to_dict(baseline["gains"]) if baseline is not None else None,
+        "optimisation": {
+            "iterations": n_iter, "stopped_by": stopped, "best_iter": best_iter,
+            "best_train_cost": state.best_cost, "initial_train_cost": costs[0],
+            "final_grad_norm": state.history[-1]["grad_norm"],
+            "tuned_is": "the iterate with the lowest training batch cost seen (TuneState.best_u)",
+        },
+        "costs": results,
+        "nominal": nominal,
+        "baseline_trace": baseline["trace"] if baseline is not None else None,
+        "simulations": sims,
+        "settings": all_settings,
+        "versions": _versions(),
+        "timestamps": {"started": meta["started"], "sessions": meta["sessions"], "finished": _now()},
+        "files": [CHECKPOINT, LOG, GAINS_JSON, FIG_TRACKING, FIG_CONTROL],
+    }
+    atomic_write_text(out / GAINS_JSON, _dumps(doc, indent=2) + "\n")
+
+    # ---- table ------------------------------------------------------------------------------
+    rows = []
+    for data, key in (("train", "train"), ("held-out", "heldout")):
+        for label in designs:
+            rows.append((data, label, results[key][label]))
+    for label, st in nominal.items():
+        rows.append(("nominal", label, {"rms_z1": st["rms_z1_exact"], "max_v": st["max_v"],
+                                        "diverged": st["diverged"]}))
+    print(f"\nbefore (paper) / after (tuned) — train: {args.batch} plants, {args.horizon:g} s; held-out: "
+          f"{args.eval_batch} plants, {args.eval_horizon:g} s; nominal: {args.eval_horizon:g} s")
+    print(format_table(rows))
+    for p in [ck_path, out / LOG, out / GAINS_JSON, *figs]:
+        say(f"  wrote {p}")
+    return 0
+
+
+def _uncertainty_dict() -> dict[str, Any]:
+    from jaxdsc import montecarlo
+
+    return montecarlo.default_uncertainty().to_dict()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status (0 ok, 2 bad options/checkpoint, 130 interrupted)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except SettingsError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    sys.exit(main())

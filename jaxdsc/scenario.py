@@ -236,7 +236,10 @@ def _delay_extremes(sc: Scenario, batch: tuple[int, ...]) -> tuple[np.ndarray, n
 
     def delays(coeffs: Any, t: Array) -> Array:
         return jnp.concatenate(
-            [jnp.reshape(plant.discrete_delays(coeffs, t), (-1,)), jnp.reshape(plant.distributed_delays(coeffs, t), (-1,))]
+            [
+                jnp.reshape(plant.discrete_delays(coeffs, t), (-1,)),
+                jnp.reshape(plant.distributed_delays(coeffs, t), (-1,)),
+            ]
         )
 
     chunk = 4096

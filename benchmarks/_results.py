@@ -1,0 +1,56 @@
+"""Shared helpers for the benchmark scripts: machine/version header and section update of
+benchmarks/RESULTS.md (each script owns one marked section; the file is written atomically)."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import resource
+import sys
+from pathlib import Path
+
+import jax
+
+from jaxdsc._io import atomic_write_text
+
+RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import optax
+
+    dev = ", ".join(sorted({d.device_kind for d in jax.devices()}))
+    return (
+        f"{datetime.date.today()} · {cpu} · {os.cpu_count()} cores · devices: {dev} · Python "
+        f"{sys.version.split()[0]} · jax {jax.__version__} · optax {optax.__version__} · "
+        f"{'float64' if jax.config.jax_enable_x64 else 'float32'}"
+    )
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far (MB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def write_section(name: str, body: str) -> None:
+    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+    header = "# Benchmark results\n\nEach section is written by the script named in it.\n"
+    text = RESULTS.read_text() if RESULTS.exists() else header
+    block = f"{start}\n{body.rstrip()}\n{end}"
+    if start in text and end in text:
+        pre, rest = text.split(start, 1)
+        _, post = rest.split(end, 1)
+        text = pre + block + post
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    atomic_write_text(RESULTS, text)

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from . import fuzzy, observer
+from ._ops import sum0
 from ._pytree import pytree_dataclass
 
 Array = jax.Array
@@ -111,14 +112,14 @@ def control(
     With ``init=True`` the DSC filters are taken at their initial value α_i(0) = α_{i,d}(0)
     (51), i.e. α_i := α_{i,d} and α̇_i = 0 (used once to initialise the state).
     """
-    n = cs.x_hat.shape[-1]
+    n = cs.x_hat.shape[0]
     xh = cs.x_hat
     e1 = y - xh[0]  # output estimation error y - x̂_1
-    psi = [fuzzy.basis(xh[: i + 1], rules) for i in range(n)]  # ψ_i(x̂̄_i)
-    theta_psi = jnp.stack([jnp.dot(cs.theta[i], psi[i]) for i in range(n)])
+    psi = [fuzzy.basis_lead(xh[: i + 1], rules) for i in range(n)]  # ψ_i(x̂̄_i)
+    theta_psi = jnp.stack([sum0(cs.theta[i] * psi[i]) for i in range(n)])
     z1 = y - yr
-    psiz = fuzzy.basis(jnp.stack([z1, y]), rules)  # ψ_Z(Z_1), Z_1 = [z_1, y] (A19)
-    psiz_sq = jnp.dot(psiz, psiz)
+    psiz = fuzzy.basis_lead(jnp.stack([z1, y]), rules)  # ψ_Z(Z_1), Z_1 = [z_1, y] (A19)
+    psiz_sq = sum0(psiz * psiz)
     # eq. (54): α_{1,d}
     a_d = (
         -gains.lam[0] * z1

@@ -7,7 +7,8 @@ RK stage value (S-9).  Distributed delays ``int_{t-d}^{t} m(y(s)) ds`` are read 
 ``F(t) - F(t - d)`` from a cumulative-integral state ``F(t) = int_0^t m(y(s)) ds`` that is
 integrated with the plant, so every read is O(1) (S-9, S-13.6).
 
-Layout: ``buf`` has shape (n_signals, L); node ``i`` (time ``i h``) lives in column ``i mod L``.
+Layout: ``buf`` has shape (n_signals, L, *batch); node ``i`` (time ``i h``) lives in column
+``i mod L``.  Trailing batch axes (the simulator's batch-last layout) are supported throughout.
 Per PERF_NOTES, a step *writes* the current node first and reads afterwards so that XLA can
 update the buffer in place.  Columns for negative node indices hold the prescribed history.
 """
@@ -42,9 +43,11 @@ def init_buffer(history: Array, length: int, dt: float, slopes: Array | None = N
     i = jnp.arange(length)
     node = jnp.where(i == 0, 0, i - length)  # column i holds node i - L (negative), column 0 node 0
     t_node = node.astype(history.dtype) * dt
-    buf = jnp.broadcast_to(history[:, None], (history.shape[0], length))
+    tail = history.shape[1:]  # trailing batch axes, if any
+    t_node = t_node.reshape((1, length) + (1,) * len(tail))
+    buf = jnp.broadcast_to(history[:, None], (history.shape[0], length) + tail)
     if slopes is not None:
-        buf = buf + slopes[:, None] * t_node[None, :]
+        buf = buf + slopes[:, None] * t_node
     return buf
 
 
@@ -79,6 +82,7 @@ def read(
     j = j.astype(jnp.int32)
     i0 = (k + j) % length
     i1 = (k + j + 1) % length
-    rows = jnp.arange(buf.shape[0])
-    val_out = buf[rows, i0] * (1.0 - w) + buf[rows, i1] * w
+    b0 = jnp.take_along_axis(buf, i0[:, None], axis=1)[:, 0]
+    b1 = jnp.take_along_axis(buf, i1[:, None], axis=1)[:, 0]
+    val_out = b0 * (1.0 - w) + b1 * w
     return jnp.where(inside, val_in, val_out)

@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._ops import softmax0, sum0
+
 Array = jax.Array
 
 _X_CLIP = 1e15  # |x| beyond this is treated as this (keeps x^2 finite in float32)
@@ -87,6 +89,28 @@ def log_weights(x: Array, rules: FuzzyRules) -> Array:
 def basis(x: Array, rules: FuzzyRules) -> Array:
     """Normalised fuzzy basis psi(x), eq. (5): (..., d) -> (..., Q), rows sum to one."""
     return jax.nn.softmax(log_weights(x, rules), axis=-1)
+
+
+def basis_lead(x: Array, rules: FuzzyRules) -> Array:
+    """psi(x) with the component axis *first*: x (d, *batch) -> (Q, *batch).
+
+    Same numbers as :func:`basis`; this layout lets the simulator keep batch axes last.
+    """
+    a = np.asarray(rules.centres, dtype=np.float64)
+    s2 = np.asarray(rules.widths, dtype=np.float64) ** 2
+    quad = -0.5 * (1.0 / s2 - 1.0 / np.max(s2))
+    lin = a / s2
+    const = -0.5 * a**2 / s2
+    x = jnp.clip(x, -_X_CLIP, _X_CLIP)
+    dtype = x.dtype
+    d = x.shape[0]
+    tail = (1,) * (x.ndim - 1)
+    out = jnp.asarray(d * const, dtype).reshape((-1,) + tail) + sum0(x)[None] * jnp.asarray(
+        lin, dtype
+    ).reshape((-1,) + tail)
+    if np.any(quad != 0.0):
+        out = out + sum0(x * x)[None] * jnp.asarray(quad, dtype).reshape((-1,) + tail)
+    return softmax0(out)
 
 
 def basis_reference(x: Array, rules: FuzzyRules) -> Array:

@@ -15,9 +15,11 @@ Reproducibility contract
   shape, whatever ``n``.  Re-running with the same settings and the same chunk size gives
   bit-identical metrics; a different chunk size changes only the batch width XLA vectorises
   over (results agree to float rounding, ~1e-6 relative in float32).
-* ``shard=True`` splits each chunk over the local devices (``jax.sharding``: a 1-D ``Mesh``
-  named ``'batch'``, ``NamedSharding(mesh, P('batch'))`` on the sample axis, gains replicated);
-  it gives the same numbers as the unsharded run.
+* ``shard=True`` runs one chunk per local device per compiled call (``jax.sharding``: a 1-D
+  ``Mesh`` named ``'batch'``, ``NamedSharding(mesh, P('batch'))`` on the sample axis, gains
+  replicated; no collectives).  Each device's share has the width of an unsharded chunk, so the
+  numbers are bit-identical to the unsharded run with the same ``chunk`` (splitting one chunk
+  over the devices would not be: XLA's CPU code for a vmapped batch depends on its width).
 * The accumulated state after each chunk is a flat dict of NumPy arrays (``on_chunk``) that
   can be saved (``np.savez``) and handed back as ``state=`` to resume; a resumed study ends
   with exactly the arrays of an uninterrupted one.
@@ -58,16 +60,20 @@ class Dist:
            clipped at ±``clip``) or 'lognormal' (a = mu, b = sigma of the log; the factor
            exp(mu + sigma z), z clipped at ±``clip``).
     mode:  how the draw combines with the nominal value: 'scale' (nominal × draw),
-           'offset' (nominal + draw) or 'absolute' (the draw replaces it).
+           'offset' (nominal + draw) or 'absolute' (the draw replaces it).  Default (None):
+           'offset' for 'normal', 'scale' for 'uniform' and 'lognormal' (as the helpers
+           :func:`uniform`, :func:`normal`, :func:`lognormal`).
     """
 
     kind: str
     a: float
     b: float
-    mode: str = "scale"
+    mode: str | None = None
     clip: float = 4.0
 
     def __post_init__(self) -> None:
+        if self.mode is None:
+            object.__setattr__(self, "mode", "offset" if self.kind == "normal" else "scale")
         if self.kind not in ("uniform", "normal", "lognormal"):
             raise ValueError(f"Dist.kind must be 'uniform', 'normal' or 'lognormal' (got {self.kind!r})")
         if self.mode not in ("scale", "offset", "absolute"):
@@ -307,22 +313,17 @@ class Uncertainty:
             return s
 
         batch = jax.vmap(corner)(jnp.asarray(bits))
-        try:
-            validate(batch, (len(bits),))
-        except ValueError as e:
-            lo, hi = 0, len(bits)  # bisect to one failing corner, for the message
-            while hi - lo > 1:
-                mid = (lo + hi) // 2
-                sub = jax.tree.map(lambda x, a=lo, b=mid: x[a:b], batch)
-                try:
-                    validate(sub, (mid - lo,))
-                except ValueError:
-                    hi = mid
-                else:
-                    lo = mid
-            vals = ", ".join(f"{p} = {_fmt(np.asarray(_get(batch, p))[lo])}" for p, _ in cons)
-            raise ValueError(f"uncertainty spec allows an invalid scenario at a corner of its ranges: {e} "
-                             f"(e.g. at {vals})") from e
+        bad = _first_violation(batch)
+        if bad is None:
+            try:
+                validate(batch, (len(bits),))  # anything else scenario.validate checks
+            except ValueError as e:
+                raise ValueError(f"uncertainty spec allows an invalid scenario at a corner of its ranges: {e}") from e
+            return
+        row, reason = bad
+        vals = ", ".join(f"{p} = {_fmt(np.asarray(_get(batch, p))[row])}" for p, _ in cons)
+        raise ValueError(f"uncertainty spec allows an invalid scenario at a corner of its ranges: {reason} "
+                         f"(e.g. at {vals})")
 
 
 def _fmt(x: np.ndarray) -> str:
@@ -512,37 +513,37 @@ def _delay_range(coeffs: Any, plant: Any, steps: int, dt: float) -> tuple[Array,
     return jax.vmap(one)(coeffs)
 
 
-def _check_chunk(batch: Scenario, ids: np.ndarray) -> None:
-    """Range checks of scenario.validate on sampled values (vectorised; one compile per study).
-    ``ids``: global sample index of each row (for the message)."""
+def _first_violation(batch: Scenario) -> tuple[int, str] | None:
+    """The first row of a stacked batch (one leading axis) that breaks a range constraint of
+    scenario.validate, and why; None if every row is valid.  Vectorised (NumPy, plus one cached
+    jitted delay scan per plant / horizon / batch width)."""
     plant, cfg = batch.plant, batch.config
+    b = int(np.shape(batch.x0)[0])
 
-    def bad_row(mask: np.ndarray) -> int:
-        return int(ids[int(np.flatnonzero(mask)[0])])
+    def first(ok: np.ndarray) -> int:
+        return int(np.flatnonzero(~ok)[0])
 
     for root in ("params", "reference", "x0", "history", "init"):
         for leaf in jax.tree.leaves(getattr(batch, root)):
-            a = np.asarray(leaf).reshape(len(ids), -1)
-            fin = np.all(np.isfinite(a), axis=1)
+            fin = np.all(np.isfinite(np.asarray(leaf).reshape(b, -1)), axis=1)
             if not fin.all():
-                raise ValueError(f"sample {bad_row(~fin)}: a value under {root!r} is not finite")
+                return first(fin), f"a value under {root!r} is not finite"
     hp = batch.params.hysteresis
-    alpha, c, b1 = (np.asarray(x).reshape(len(ids)) for x in (hp.alpha, hp.c, hp.B1))
-    for name, ok in (("params.hysteresis.alpha must be > 0", alpha > 0), ("params.hysteresis.c must be > 0", c > 0),
+    alpha, c, b1 = (np.asarray(x).reshape(b) for x in (hp.alpha, hp.c, hp.B1))
+    for what, ok in (("params.hysteresis.alpha must be > 0", alpha > 0), ("params.hysteresis.c must be > 0", c > 0),
                      ("params.hysteresis: c must be > B1 (eq. (12))", c > b1)):
         if not ok.all():
-            j = int(np.flatnonzero(~ok)[0])
-            raise ValueError(f"sample {int(ids[j])}: {name} (alpha = {alpha[j]:.6g}, c = {c[j]:.6g}, "
-                             f"B1 = {b1[j]:.6g})")
-    c0 = np.asarray(batch.init.c0).reshape(len(ids))
+            j = first(ok)
+            return j, f"{what} (alpha = {alpha[j]:.6g}, c = {c[j]:.6g}, B1 = {b1[j]:.6g})"
+    c0 = np.asarray(batch.init.c0).reshape(b)
     if not (c0 > 0).all():
-        raise ValueError(f"sample {bad_row(~(c0 > 0))}: init.c0 (ĉ(0)) must be > 0")
+        return first(c0 > 0), "init.c0 (ĉ(0)) must be > 0"
     if cfg.projection:
-        cmin = np.asarray(batch.gains.c_min).reshape(len(ids), -1)[:, 0]
+        cmin = np.asarray(batch.gains.c_min).reshape(b, -1)[:, 0]
         if not (c0 >= cmin).all():
-            raise ValueError(f"sample {bad_row(~(c0 >= cmin))}: init.c0 (ĉ(0)) must be >= gains.c_min")
+            return first(c0 >= cmin), "init.c0 (ĉ(0)) must be >= gains.c_min when the projection is on"
     if plant.n_disc + plant.n_dist == 0:
-        return
+        return None
     lo, hi = (np.asarray(x) for x in _delay_range(batch.params.coeffs, plant, cfg.steps, float(cfg.dt)))
     names = [f"discrete delay {j}" for j in range(plant.n_disc)] + [
         f"distributed delay {k}" for k in range(plant.n_dist)]
@@ -552,10 +553,17 @@ def _check_chunk(batch: Scenario, ids: np.ndarray) -> None:
                          (hi[:, j] <= plant.max_delay * (1 + 1e-6),
                           f"is longer than the history buffer (plant.max_delay = {plant.max_delay} s)")):
             if not ok.all():
-                r = int(np.flatnonzero(~ok)[0])
-                raise ValueError(f"sample {int(ids[r])}: {name} of plant {plant.name!r} {what} "
-                                 f"(range [{lo[r, j]:.4g}, {hi[r, j]:.4g}] s); allowed range "
-                                 f"[0, {plant.max_delay}] s")
+                r = first(ok)
+                return r, (f"{name} of plant {plant.name!r} {what} (range [{lo[r, j]:.4g}, {hi[r, j]:.4g}] s); "
+                           f"allowed range [0, {plant.max_delay}] s")
+    return None
+
+
+def _check_chunk(batch: Scenario, ids: np.ndarray) -> None:
+    """Raise ValueError naming the global sample index (``ids[row]``) of the first invalid row."""
+    bad = _first_violation(batch)
+    if bad is not None:
+        raise ValueError(f"sample {int(ids[bad[0]])}: {bad[1]}")
 
 
 def _designs(sc: Scenario, gains: Any) -> dict[str, Gains]:
@@ -624,11 +632,15 @@ def run(
                   without replacement (from ``default_rng(seed + 1)``), per design.
     record_all:   record these fields for *every* sample (``Study.records``, (n, R) per field;
                   mind the memory: n × config.n_records values per field and design).
-    shard:        split each chunk over all local devices; ``chunk`` must be a multiple of the
-                  device count.
+    shard:        run one chunk per local device in each compiled call (``jax.sharding``:
+                  ``NamedSharding(Mesh(devices, ('batch',)), P('batch'))`` on the sample axis, gains
+                  replicated).  Each device computes exactly what an unsharded call on its chunk
+                  computes, so the results are bit-identical to ``shard=False`` with the same
+                  ``chunk`` (and a study may be resumed with or without sharding).
     return_params: also return the sampled value of every uncertainty path (``Study.params``).
-    progress:     ``progress(chunks_done, n_chunks)`` after each chunk.
-    on_chunk:     ``on_chunk(chunks_done, state)`` after each chunk; ``state`` is a flat dict of
+    progress:     ``progress(chunks_done, n_chunks)`` after each compiled call (one chunk, or one
+                  per device when sharded).
+    on_chunk:     ``on_chunk(chunks_done, state)`` after each compiled call; ``state`` is a flat dict of
                   NumPy arrays (save it with ``np.savez``).  An exception raised there stops the
                   study (the state handed over is complete up to that chunk).
     state:        a state from ``on_chunk`` (or ``Study.state``) to resume from; it must come
@@ -670,11 +682,10 @@ def run(
         raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(sim.RECORD_FIELDS)}")
 
     sharding = None
+    n_dev = 1
     if shard:
         sharding = batch_sharding()
-        n_dev = sharding.mesh.size
-        if chunk % n_dev:
-            raise ValueError(f"chunk ({chunk}) must be a multiple of the local device count ({n_dev}) to shard")
+        n_dev = int(sharding.mesh.size)
         gains_f = {lab: jax.device_put(g, _replicated(sharding)) for lab, g in gains_f.items()}
 
     settings = {"n": n, "seed": seed, "chunk": chunk, "keep_worst": keep_worst, "keep_random": keep_random,
@@ -686,6 +697,8 @@ def run(
         if str(st.get("study_key", "")) != key:
             raise ValueError("state comes from a study with different settings (scenario, gains, uncertainty, "
                              "n, seed, chunk, keep/record options); cannot resume from it")
+        if not 0 <= int(st["next_chunk"]) <= n_chunks:
+            raise ValueError(f"state: next_chunk {int(st['next_chunk'])} is outside [0, {n_chunks}]")
     else:
         st = {"study_key": np.array(key), "next_chunk": np.array(0, np.int64)}
     random_ids = np.sort(np.random.default_rng(seed + 1).choice(n, size=keep_random, replace=False)) \
@@ -693,12 +706,16 @@ def run(
     st["random_ids"] = random_ids.astype(np.int64)
     base = jax.random.PRNGKey(seed)
 
-    for ci in range(int(st["next_chunk"]), n_chunks):
-        idx = np.arange(ci * chunk, (ci + 1) * chunk)
+    # one compiled call runs n_dev chunks (one per device when sharded); each chunk is sampled
+    # on its own and every device computes exactly what an unsharded call on that chunk would
+    for ci in range(int(st["next_chunk"]), n_chunks, n_dev):
+        idx = np.arange(ci * chunk, (ci + n_dev) * chunk)
         real = idx < n
         ids = idx[real]
         idx_c = np.minimum(idx, n - 1)
-        batch, vals = _sample_jit(sc, base, jnp.asarray(idx_c, jnp.int32), uncertainty)
+        parts = [_sample_jit(sc, base, jnp.asarray(idx_c[j * chunk:(j + 1) * chunk], jnp.int32), uncertainty)
+                 for j in range(n_dev)]
+        batch, vals = parts[0] if n_dev == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
         _check_chunk(batch, idx_c)
         if return_params:
             for path, v in vals.items():
@@ -737,11 +754,12 @@ def run(
                     if sk not in st:
                         st[sk] = np.zeros((keep_random,) + recs[f].shape[1:], recs[f].dtype)
                     st[sk][pos[hit]] = recs[f][hit]
-        st["next_chunk"] = np.array(ci + 1, np.int64)
+        done = min(ci + n_dev, n_chunks)
+        st["next_chunk"] = np.array(done, np.int64)
         if on_chunk is not None:
-            on_chunk(ci + 1, st)
+            on_chunk(done, st)
         if progress is not None:
-            progress(ci + 1, n_chunks)
+            progress(done, n_chunks)
     return _study_from_state(st, labels, n, seed, chunk, rec_keep, rec_all, keep_worst, keep_random, return_params,
                              uncertainty)
 

@@ -25,8 +25,8 @@ Array = jax.Array
 
 
 def derivatives(x_hat: Array, y: Array, theta_psi: Array, K: Array, c_hat: Array, v: Array) -> Array:
-    """dxhat/dt of eq. (15): x_hat, theta_psi, K (n,); y, c_hat, v scalars -> (n,)."""
-    chain = jnp.concatenate([x_hat[1:], jnp.reshape(c_hat * v, (1,))])
+    """dxhat/dt of eq. (15): x_hat, theta_psi, K (n, *batch); y, c_hat, v (*batch) -> (n, *batch)."""
+    chain = jnp.concatenate([x_hat[1:], (c_hat * v)[None]])
     return chain + theta_psi + K * (y - x_hat[0])
 
 

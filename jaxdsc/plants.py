@@ -51,7 +51,7 @@ def _zero_h(coeffs: Coeffs, xd: Array) -> Array:
 
 
 def _none_m(coeffs: Coeffs, x: Array) -> Array:
-    return jnp.zeros((0,), dtype=x.dtype)
+    return jnp.zeros((0,) + jnp.shape(x)[1:], dtype=x.dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,11 +110,11 @@ class Plant:
 
 
 def rhs(plant: Plant, params: PlantParams, x: Array, phi: Array, xd: Array, integrals: Array) -> Array:
-    """dx/dt of the plant, eq. (1) generalised (see module docstring).  Returns (n,)."""
-    chain = jnp.concatenate([x[1:], jnp.reshape(phi, (1,))])
+    """dx/dt of the plant, eq. (1) generalised (see module docstring).  Returns (n, *batch)."""
+    chain = jnp.concatenate([x[1:], jnp.asarray(phi)[None]])
     out = chain + plant.f(params.coeffs, x) + plant.h(params.coeffs, xd)
     if plant.n_dist:
-        out = out + jnp.asarray(plant.dist_matrix(), x.dtype) @ integrals
+        out = out + jnp.tensordot(jnp.asarray(plant.dist_matrix(), x.dtype), integrals, axes=1)
     return out
 
 
@@ -150,7 +150,7 @@ def strict_feedback(
         return jnp.stack([f_t[i](c, x[: i + 1]) for i in range(n)])
 
     def h_all(c: Coeffs, xd: Array) -> Array:
-        out = [jnp.zeros((), xd.dtype)] * n
+        out = [jnp.zeros_like(xd[0]) if xd.shape[0] else jnp.zeros((), xd.dtype)] * n
         for j, i in enumerate(disc_rows):
             out[i] = h_t[i](c, xd[j])
         return jnp.stack(out)

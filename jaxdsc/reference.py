@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._ops import sum0
 from ._pytree import pytree_dataclass
 
 Array = jax.Array
@@ -14,7 +15,7 @@ Array = jax.Array
 class SumOfSines:
     """y_r(t) = offset + sum_j amplitude_j sin(frequency_j t + phase_j).
 
-    amplitude, frequency (rad/s), phase (rad): (m,) arrays; offset: scalar.  All traced, so a
+    amplitude, frequency (rad/s), phase (rad): (m,) arrays (or (m, *batch)); offset: scalar.  All traced, so a
     Monte Carlo study can vary them.  The paper's reference (S-7.3) is
     0.5 sin(0.5 t) + 0.5 sin(t).
     """
@@ -26,11 +27,11 @@ class SumOfSines:
 
     def value(self, t: Array) -> Array:
         """y_r(t), scalar t -> scalar."""
-        return self.offset + jnp.sum(self.amplitude * jnp.sin(self.frequency * t + self.phase))
+        return self.offset + sum0(self.amplitude * jnp.sin(self.frequency * t + self.phase))
 
     def derivative(self, t: Array) -> Array:
         """dy_r/dt at t."""
-        return jnp.sum(self.amplitude * self.frequency * jnp.cos(self.frequency * t + self.phase))
+        return sum0(self.amplitude * self.frequency * jnp.cos(self.frequency * t + self.phase))
 
     @staticmethod
     def paper() -> SumOfSines:

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import controller, delay, hysteresis, plants
+from . import _ops, controller, delay, hysteresis, plants
 from ._pytree import pytree_dataclass
 from .controller import ControllerState
 from .scenario import Scenario, SimConfig, as_float, batch_shape, history_length, validate
@@ -121,19 +121,33 @@ class Result:
 # ----------------------------------------------------------------------------------------------
 
 
+def _batch(sc: Scenario) -> tuple[int, ...]:
+    """Trailing batch shape of a (batch-last) scenario: () for one closed loop."""
+    return tuple(sc.x0.shape[1:])
+
+
+def _lead(x: Array, n: int, batch: tuple[int, ...]) -> Array:
+    """Broadcast a user-callable output (n,) or (n, *batch) to (n, *batch)."""
+    x = jnp.asarray(x)
+    x = jnp.reshape(x, (n,) + x.shape[1:] if x.ndim else (n,))
+    return jnp.broadcast_to(x.reshape(x.shape + (1,) * (1 + len(batch) - x.ndim)), (n,) + batch)
+
+
 def _signals(sc: Scenario, x: Array, F: Array) -> Array:
-    """Values of the buffered signals: delayed states, then cumulative integrals.  (S,)"""
+    """Values of the buffered signals: delayed states, then cumulative integrals.  (S, *batch)"""
     return jnp.concatenate([x[jnp.asarray(sc.plant.delayed_states, dtype=jnp.int32)], F])
 
 
 def _delays(sc: Scenario, t: Array) -> Array:
+    """All delays at time t (s): discrete then distributed, (S, *batch)."""
     c = sc.params.coeffs
-    return jnp.concatenate(
-        [
-            jnp.reshape(sc.plant.discrete_delays(c, t), (-1,)),
-            jnp.reshape(sc.plant.distributed_delays(c, t), (-1,)),
-        ]
-    )
+    b = _batch(sc)
+    parts = []
+    if sc.plant.n_disc:
+        parts.append(_lead(sc.plant.discrete_delays(c, t), sc.plant.n_disc, b))
+    if sc.plant.n_dist:
+        parts.append(_lead(sc.plant.distributed_delays(c, t), sc.plant.n_dist, b))
+    return jnp.concatenate(parts) if parts else jnp.zeros((0,) + b, sc.x0.dtype)
 
 
 def _ctrl_init(sc: Scenario, y: Array, t: Array) -> ControllerState:
@@ -141,7 +155,7 @@ def _ctrl_init(sc: Scenario, y: Array, t: Array) -> ControllerState:
     ini = sc.init
     cs = ControllerState(
         x_hat=ini.x_hat0,
-        alpha=jnp.zeros((sc.n - 1,), ini.x_hat0.dtype),
+        alpha=jnp.zeros((sc.n - 1,) + _batch(sc), ini.x_hat0.dtype),
         theta=ini.theta0,
         beta=ini.beta0,
         eps=ini.eps0,
@@ -160,24 +174,28 @@ def _control_at(sc: Scenario, dyn: Dyn, t: Array) -> tuple[Array, controller.Aux
     )
 
 
-def _zero_integrals(dtype: Any) -> Integrals:
-    z = jnp.zeros((), dtype)
+def _zero_integrals(dtype: Any, batch: tuple[int, ...]) -> Integrals:
+    z = jnp.zeros(batch, dtype)
     return Integrals(z, z, z, z, z, z, z, z)
 
 
 def init_state(sc: Scenario) -> SimState:
-    """Initial scan carry: plant at x0, F = 0, controller at ĉ(0) etc., buffer = history."""
+    """Initial scan carry: plant at x0, F = 0, controller at ĉ(0) etc., buffer = history.
+
+    Works for one closed loop and for a batch-last scenario (every leaf with trailing batch axes).
+    """
     dtype = sc.x0.dtype
+    b = _batch(sc)
     t0 = jnp.zeros((), dtype)
     n_dist = sc.plant.n_dist
-    dyn = Dyn(x=sc.x0, F=jnp.zeros((n_dist,), dtype), ctrl=_ctrl_init(sc, sc.x0[0], t0))
+    dyn = Dyn(x=sc.x0, F=jnp.zeros((n_dist,) + b, dtype), ctrl=_ctrl_init(sc, sc.x0[0], t0))
     v0, _ = _control_at(sc, dyn, t0)
     hp = sc.params.hysteresis
     u0 = sc.init.phi0 - hp.c * v0  # φ(v(0)) = φ_0 (A11)
     # history: delayed states constant = history; F(s) = s m(x_hist) for s < 0
-    hist = _signals(sc, sc.history, jnp.zeros((n_dist,), dtype))
+    hist = _signals(sc, sc.history, jnp.zeros((n_dist,) + b, dtype))
     slopes = jnp.concatenate(
-        [jnp.zeros((sc.plant.n_disc,), dtype), jnp.reshape(sc.plant.m(sc.params.coeffs, sc.history), (-1,))]
+        [jnp.zeros((sc.plant.n_disc,) + b, dtype), _lead(sc.plant.m(sc.params.coeffs, sc.history), n_dist, b)]
     )
     buf = delay.init_buffer(hist, history_length(sc), sc.config.dt, slopes)
     return SimState(
@@ -186,9 +204,9 @@ def init_state(sc: Scenario) -> SimState:
         u=u0,
         v_prev=v0,
         buf=buf,
-        acc=_zero_integrals(dtype),
-        diverged=jnp.zeros((), bool),
-        t_diverged=jnp.full((), jnp.inf, dtype),
+        acc=_zero_integrals(dtype, b),
+        diverged=jnp.zeros(b, bool),
+        t_diverged=jnp.full(b, jnp.inf, dtype),
     )
 
 
@@ -208,8 +226,8 @@ def _derivative(
     u = hysteresis.segment(u_ref, v_ref, v, p.hysteresis)  # exact backlash update, S-2
     phi = hysteresis.output(u, v, p.hysteresis)
     d = Dyn(
-        x=plants.rhs(plant, p, x, phi, xd, integrals),  # eq. (1) / (74)
-        F=jnp.reshape(plant.m(p.coeffs, x), (-1,)),
+        x=_lead(plants.rhs(plant, p, x, phi, xd, integrals), plant.n, _batch(sc)),  # eq. (1) / (74)
+        F=_lead(plant.m(p.coeffs, x), plant.n_dist, _batch(sc)),
         ctrl=controller.derivatives(sc.gains, dyn.ctrl, aux, y, v, sc.init.c0, a, cfg.projection),
     )
     return d, (v, aux, u)
@@ -219,12 +237,19 @@ def _axpy(a: Any, x: Dyn, y: Dyn) -> Dyn:
     return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
 
 
-def _all_finite(tree: Any) -> Array:
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(tree)]))
+def _stack_lead(tree: Any, nb: int) -> Array:
+    """All values of a tree as one (N, *batch) array (batch axes last)."""
+    return jnp.concatenate([_ops.flatten_lead(x, nb) for x in jax.tree.leaves(tree)])
 
 
-def _max_abs(tree: Any) -> Array:
-    return jnp.max(jnp.stack([jnp.max(jnp.abs(leaf)) for leaf in jax.tree.leaves(tree)]))
+def _all_finite(tree: Any, nb: int) -> Array:
+    """Per trajectory (the last ``nb`` axes are batch axes): every value finite."""
+    return _ops.all0(jnp.isfinite(_stack_lead(tree, nb)))
+
+
+def _max_abs(tree: Any, nb: int) -> Array:
+    """Per trajectory: the largest |value| over the tree."""
+    return _ops.max0(jnp.abs(_stack_lead(tree, nb)))
 
 
 def step(sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState) -> SimState:
@@ -266,10 +291,11 @@ def step(sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState) -> SimS
         max_v_late=jnp.where(late, jnp.maximum(acc.max_v_late, jnp.abs(v_k)), acc.max_v_late),
     )
     bound = cfg.divergence_bound
+    nb = s.diverged.ndim
     bad = (
-        ~_all_finite(new)
+        ~_all_finite(new, nb)
         | ~jnp.isfinite(v_k)
-        | (_max_abs(new) > bound)
+        | (_max_abs(new, nb) > bound)
         | (jnp.abs(v_k) > bound)
         | (new.ctrl.c_hat <= 0)
     )
@@ -297,7 +323,7 @@ def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Arra
     u = hysteresis.segment(s.u, s.v_prev, v, sc.params.hysteresis)
     cs = dyn.ctrl
     allf = {
-        "t": t,
+        "t": jnp.broadcast_to(t, s.diverged.shape),
         "y": dyn.x[0],
         "yr": sc.reference.value(t),
         "z1": aux.z[0],
@@ -308,7 +334,7 @@ def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Arra
         "c_hat": cs.c_hat,
         "beta1_hat": cs.beta,
         "eps1_hat": cs.eps,
-        "theta_hat_norm": jnp.sqrt(jnp.sum(cs.theta**2, axis=-1)),
+        "theta_hat_norm": jnp.sqrt(jnp.stack([_ops.sum0(th * th) for th in cs.theta])),
         "z": aux.z,
         "alpha": cs.alpha,
         "omega_hat": cs.omega,
@@ -347,12 +373,46 @@ def simulate(
 
     ``sc`` must already be validated (see :func:`rollout`).  Shapes: see :class:`Result`.
     """
+    return _run(sc, controller.c_law_gain(sc.gains), record, v_limit, checkpoint, levels)
+
+
+def to_batch_last(batch: Scenario) -> Scenario:
+    """Move the leading batch axis of every leaf of a stacked scenario to the end."""
+    return jax.tree.map(lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1), batch)
+
+
+def simulate_batch(
+    batch: Scenario,
+    record: Sequence[str] | None = RECORD_FIELDS,
+    v_limit: float | Array = 25.0,
+    checkpoint: bool = False,
+    levels: int = 3,
+) -> Result:
+    """Run a stacked batch (leading axis B, see :func:`jaxdsc.stack`) as one scan.
+
+    Numerically the same as ``jax.vmap(simulate)`` but internally *batch-last*: every per-trajectory
+    quantity is a contiguous (B,) vector and component axes lead, which XLA fuses into far fewer,
+    larger loops than the vmapped batch-first layout.  Result fields have the leading batch axis.
+    """
+    a = jax.vmap(controller.c_law_gain)(batch.gains)
+    res = _run(to_batch_last(batch), a, record, v_limit, checkpoint, levels)
+    # records are (R, ..., B) -> (B, R, ...); per-trajectory fields are already (B,)
+    return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0) if x.ndim >= 2 else x, res)
+
+
+def _run(
+    sc: Scenario,
+    a: Array,
+    record: Sequence[str] | None,
+    v_limit: float | Array,
+    checkpoint: bool,
+    levels: int,
+) -> Result:
     cfg: SimConfig = sc.config
     fields = tuple(record or ())
     bad = set(fields) - set(RECORD_FIELDS)
     if bad:
         raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(RECORD_FIELDS)}")
-    a = controller.c_law_gain(sc.gains)
     s0 = init_state(sc)
     safe = s0.dyn
     v_limit = jnp.asarray(v_limit, sc.x0.dtype)
@@ -424,7 +484,7 @@ def _simulate_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array) -> Resu
 
 @functools.partial(jax.jit, static_argnames=("record",))
 def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array) -> Result:
-    return jax.vmap(lambda s: simulate(s, record, v_limit))(sc)
+    return simulate_batch(sc, record, v_limit)
 
 
 def rollout(

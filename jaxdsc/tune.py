@@ -186,9 +186,14 @@ def batch_value_and_grad(
     if mode == "reverse":
         vg = jax.value_and_grad(one, has_aux=True)
     else:
+
         def vg(u, sc, w):  # type: ignore[no-untyped-def]
-            (j, aux), = (one(u, sc, w),)
-            grad = jax.jacfwd(lambda uu: one(uu, sc, w)[0])(u)
+            # one forward-mode pass gives the value, the aux and the derivative
+            def with_value(uu):  # type: ignore[no-untyped-def]
+                j, aux = one(uu, sc, w)
+                return j, (j, aux)
+
+            grad, (j, aux) = jax.jacfwd(with_value, has_aux=True)(u)
             return (j, aux), grad
 
     def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array], dict[str, Array]]:
@@ -237,8 +242,11 @@ class TuneState(NamedTuple):
 
 
 def make_optimizer(lr: float = 0.05, iters: int = 100, clip: float = 1.0) -> optax.GradientTransformation:
-    """Adam with global-norm clipping and a warmup-cosine learning-rate schedule."""
-    sched = optax.warmup_cosine_decay_schedule(0.0, lr, max(1, iters // 10), max(2, iters), lr * 0.05)
+    """Adam with global-norm clipping and a warmup-cosine learning-rate schedule.
+
+    ``iters`` is the schedule length (warmup over the first 10 %, from lr/10, then cosine decay
+    to lr/20); keep it fixed across a resumed run so the iterates match an uninterrupted one."""
+    sched = optax.warmup_cosine_decay_schedule(0.1 * lr, lr, max(1, iters // 10), max(2, iters), lr * 0.05)
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(sched))
 
 
@@ -271,7 +279,7 @@ def optimize(
         updates, opt_state = opt.update(grad, state.opt_state, state.u)
         u_new = optax.apply_updates(state.u, updates)
         improved = j < state.best_cost * (1 - 1e-3)
-        row = {"iter": state.it, "cost": j, "grad_norm": float(optax.global_norm(grad)),
+        row = {"iter": state.it, "cost": j, "grad_norm": float(optax.tree.norm(grad)),
                "diverged_frac": float(np.mean(np.asarray(aux["diverged"]))),
                "rms_z1": float(np.mean(np.asarray(aux["rms_z1"])))}
         state = TuneState(

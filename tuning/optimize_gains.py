@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import functools
 import importlib.metadata
 import json
 import math
@@ -381,17 +380,12 @@ def settings_diff(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
 # ----------------------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=16)
-def _cost_fn(space: Any) -> Any:
-    """One jitted batch-cost function per gain space (reused across main() calls)."""
-    from jaxdsc import tune
-
-    return tune.batch_cost(space)
-
-
 def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
     """Mean cost and its terms, RMS z1 (mean, max), max |v| (max), diverged count over a batch."""
-    j, aux = _cost_fn(space)(u, batch, weights)
+    from jaxdsc import tune
+
+    # tune.batch_cost is cached per gain space: the baseline and every main() call share one program
+    j, aux = tune.batch_cost(space)(u, batch, weights)
     aux = {k: np.asarray(v) for k, v in aux.items()}
     out: dict[str, Any] = {"cost": float(j)}
     for k in ("track", "late", "effort", "chatter", "sat"):
@@ -414,10 +408,19 @@ def nominal_rollout(sc: Any, gains: Any, v_limit: float) -> Any:
     return jax.tree.map(lambda x: None if x is None else np.asarray(x), res)
 
 
-def nominal_stats(res: Any) -> dict[str, Any]:
+def nominal_stats(res: Any, sc: Any, weights: Any) -> dict[str, Any]:
+    from jaxdsc import tune
+
+    cfg = sc.config
+    terms = {k: float(v) for k, v in tune.cost_terms(res, weights, cfg.t_final, cfg.transient_time).items()}
+    cost = sum(terms.values())
+    if bool(np.asarray(res.diverged)) or not math.isfinite(cost):
+        cost = float(weights.diverged_cost)
     valid = np.asarray(res.valid, bool)
     z1 = np.asarray(res.z1, float)[valid]
     return {
+        "cost": cost,
+        **terms,
         "rms_z1": float(np.sqrt(np.mean(z1**2))) if z1.size else None,
         "rms_z1_exact": float(np.sqrt(np.asarray(res.integrals.iz1) / float(np.asarray(res.t)[-1]))),
         "max_abs_z1": float(np.max(np.abs(z1))) if z1.size else None,
@@ -443,12 +446,16 @@ def plot_compare(runs: dict[str, Any], field: str, path: Path, title: str, ylabe
               "baseline": {"color": "C2", "lw": 0.6, "ls": "--"}}
     fig = Figure(figsize=(9.0, 6.0), layout="constrained")
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    mags = []
     for label, res in runs.items():
         t = np.asarray(res.t, float)
         y = _masked(res, field)
         st = styles.get(label, {"lw": 0.7})
         ax1.plot(t, y, label=label, **st)
-        ax2.semilogy(t, np.maximum(np.abs(y), 1e-12), label=label, **st)
+        mag = np.abs(y)
+        mag[~(mag > 0)] = np.nan  # exact zeros (e.g. z1(0) = 0) have no place on a log axis
+        mags.append(mag)
+        ax2.semilogy(t, mag, label=label, **st)
         if bool(np.asarray(res.diverged)) and math.isfinite(float(np.asarray(res.t_diverged))):
             for ax in (ax1, ax2):
                 ax.axvline(float(np.asarray(res.t_diverged)), color=st.get("color", "k"), ls=":", lw=1.0)
@@ -456,6 +463,9 @@ def plot_compare(runs: dict[str, Any], field: str, path: Path, title: str, ylabe
         for s in (-1, 1):
             ax1.axhline(s * v_limit, color="0.4", ls="--", lw=0.6)
         ax2.axhline(v_limit, color="0.4", ls="--", lw=0.6, label=f"M = {v_limit:g}")
+    finite = np.concatenate([m[np.isfinite(m)] for m in mags]) if mags else np.zeros(0)
+    if finite.size:  # at most six decades below the largest value
+        ax2.set_ylim(max(float(finite.min()), float(finite.max()) * 1e-6) * 0.8, float(finite.max()) * 1.5)
     ax1.set_ylabel(ylabel)
     ax2.set_ylabel(f"|{ylabel}|")
     ax2.set_xlabel("Time (s)")
@@ -565,6 +575,8 @@ def run(args: argparse.Namespace) -> int:
             raise SettingsError(f"{ck_path} exists: pass --resume to continue that run, or --force to start afresh")
         if settings["schedule_iters"] is None:
             settings["schedule_iters"] = args.iters
+        if (out / GAINS_JSON).exists():  # a previous run's result must not pass for this one's
+            (out / GAINS_JSON).unlink()
 
     space = tune.GainSpace(names=tuple(settings["tune"]))
     weights = tune.CostWeights(**settings["weights"])
@@ -598,8 +610,7 @@ def run(args: argparse.Namespace) -> int:
     wall0 = float(meta["train_wall_s"])
     evaluated = {"u": state.u}  # the iterate whose cost the next row reports
     iter_walls: list[float] = []
-    progress = Progress(args.iters, state.it, args.quiet)
-    t_iter = [time.perf_counter()]
+    saved_it = [state.it]  # iterations held by the checkpoint on disk
 
     def checkpoint(st: Any, row: dict[str, Any]) -> None:
         now = time.perf_counter()
@@ -612,6 +623,7 @@ def run(args: argparse.Namespace) -> int:
                              time=_now(), gains={n: np.asarray(getattr(g, n)).tolist() for n in space.names}))
         save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": state_to_payload(st),
                                   "log": log_rows, "meta": meta})
+        saved_it[0] = st.it
         write_log(out / LOG, log_rows)
         progress.update(row, st.best_cost)
 
@@ -623,15 +635,20 @@ def run(args: argparse.Namespace) -> int:
     if state.it < args.iters and state.stale < args.patience:
         say(f"optimising {', '.join(space.names)} ({args.mode} mode), iterations {state.it + 1}..{args.iters}; "
             "the first one includes compilation")
+    progress = Progress(args.iters, state.it, args.quiet)
+    t_iter = [time.perf_counter()]
     try:
         state = tune.optimize(space, train, weights, args.iters, opt, state, patience=args.patience,
                               mode=args.mode, callback=checkpoint)
     except KeyboardInterrupt:
         progress.close()
-        print(f"\ninterrupted; {ck_path} holds iteration {len(log_rows)} — rerun with --resume to continue",
+        print(f"\ninterrupted; {ck_path} holds {saved_it[0]} iteration(s) — rerun with --resume to continue",
               file=sys.stderr)
         return 130
     progress.close()
+    # the final state (again, with this session in its metadata; a no-op run also records itself)
+    save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": state_to_payload(state),
+                              "log": log_rows, "meta": meta})
     stopped = "patience" if state.stale >= args.patience else "iters"
     n_iter = state.it
     session_iters = n_iter - session_it0
@@ -643,9 +660,14 @@ def run(args: argparse.Namespace) -> int:
     tuned_gains = space.to_gains(tuned_u, base_gains)
     say(f"optimisation done: {n_iter} iterations (stopped by {stopped}); best training cost "
         f"{state.best_cost:.6g} at iteration {best_iter} (paper gains: {costs[0]:.6g})")
+    if best_iter == 0:
+        say("  no iterate beat the paper gains on the training batch: the 'tuned' gains are the paper's")
 
     # ---- baseline ---------------------------------------------------------------------------
     baseline = None
+    t0 = time.perf_counter()
+    paper_train = evaluate(space, u0, train, weights)  # also compiles the batch cost before timing the baseline
+    eval_wall_paper = time.perf_counter() - t0
     t0 = time.perf_counter()
     if args.baseline:
         say(f"random-search baseline: {n_iter} batch-cost evaluations ...")
@@ -664,14 +686,14 @@ def run(args: argparse.Namespace) -> int:
         designs["baseline"] = baseline["u"]
     results: dict[str, dict[str, Any]] = {"train": {}, "heldout": {}}
     for label, u in designs.items():
-        results["train"][label] = evaluate(space, u, train, weights)
+        results["train"][label] = paper_train if label == "paper" else evaluate(space, u, train, weights)
         results["heldout"][label] = evaluate(space, u, heldout, weights)
     gains_of = {"paper": base_gains, "tuned": tuned_gains}
     if baseline is not None:
         gains_of["baseline"] = baseline["gains"]
     nominal_runs = {label: nominal_rollout(eval_sc, g, float(weights.v_limit)) for label, g in gains_of.items()}
-    nominal = {label: nominal_stats(r) for label, r in nominal_runs.items()}
-    eval_wall = time.perf_counter() - t0
+    nominal = {label: nominal_stats(r, eval_sc, weights) for label, r in nominal_runs.items()}
+    eval_wall = time.perf_counter() - t0 + eval_wall_paper
 
     title = (f"{args.preset}, nominal plant, dt = {args.eval_dt:g} s, T = {args.eval_horizon:g} s: "
              f"paper vs tuned gains")
@@ -715,6 +737,7 @@ def run(args: argparse.Namespace) -> int:
             "simulations": len(baseline["trace"]) * args.batch,
             "kind": "forward-only (one of them is the paper gains, the starting point)",
             "wall_s_per_evaluation": round(baseline_wall / max(1, len(baseline["trace"])), 4),
+            "wall_note": "the batch cost was compiled before this was timed",
         }
 
     # ---- gains.json ---------------------------------------------------------------------------
@@ -752,8 +775,7 @@ def run(args: argparse.Namespace) -> int:
         for label in designs:
             rows.append((data, label, results[key][label]))
     for label, st in nominal.items():
-        rows.append(("nominal", label, {"rms_z1": st["rms_z1_exact"], "max_v": st["max_v"],
-                                        "diverged": st["diverged"]}))
+        rows.append(("nominal", label, dict(st, rms_z1=st["rms_z1_exact"])))
     print(f"\nbefore (paper) / after (tuned) — train: {args.batch} plants, {args.horizon:g} s; held-out: "
           f"{args.eval_batch} plants, {args.eval_horizon:g} s; nominal: {args.eval_horizon:g} s")
     print(format_table(rows))
@@ -777,6 +799,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SettingsError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # outside the optimisation loop (which reports its own interruption)
+        print(f"\n{PROG}: interrupted; --resume continues from the last checkpoint", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,0 +1,53 @@
+"""Reductions over a short *leading* axis, unrolled into elementwise operations.
+
+In the batch-last layout every per-trajectory quantity is a (B,) row; a ``jnp.sum(x, axis=0)``
+over 2-7 rows is a separate reduce kernel on XLA:CPU, while the unrolled ``x[0] + x[1] + ...``
+fuses with its neighbours into one loop (PERF_NOTES 5: fewer, larger fusions).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+_UNROLL_MAX = 32
+
+
+def sum0(x: Array) -> Array:
+    """Sum over axis 0."""
+    if x.shape[0] == 0:
+        return jnp.zeros(x.shape[1:], x.dtype)
+    if x.shape[0] > _UNROLL_MAX:
+        return jnp.sum(x, axis=0)
+    return functools.reduce(jnp.add, [x[i] for i in range(x.shape[0])])
+
+
+def max0(x: Array) -> Array:
+    """Maximum over axis 0."""
+    if x.shape[0] > _UNROLL_MAX:
+        return jnp.max(x, axis=0)
+    return functools.reduce(jnp.maximum, [x[i] for i in range(x.shape[0])])
+
+
+def all0(x: Array) -> Array:
+    """Logical and over axis 0."""
+    if x.shape[0] > _UNROLL_MAX:
+        return jnp.all(x, axis=0)
+    return functools.reduce(jnp.logical_and, [x[i] for i in range(x.shape[0])])
+
+
+def softmax0(x: Array) -> Array:
+    """Softmax over axis 0 (max-shifted, like ``jax.nn.softmax``)."""
+    m = jax.lax.stop_gradient(max0(x))
+    e = jnp.exp(x - m[None])
+    return e / sum0(e)[None]
+
+
+def flatten_lead(x: Array, nb: int) -> Array:
+    """Reshape so that all non-batch (leading) axes form one axis: (*lead, *batch) -> (L, *batch)."""
+    batch = x.shape[x.ndim - nb :] if nb else ()
+    return jnp.reshape(x, (-1,) + batch)

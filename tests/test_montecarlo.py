@@ -1,0 +1,419 @@
+"""Monte Carlo runner (jaxdsc.montecarlo) and the tuning/monte_carlo.py command.
+
+Short horizons (0.2 s at dt = 1 ms) and n <= 20; the run() calls below share one compiled
+program with the CLI test (same config, record fields and chunk), so the file compiles the
+closed loop only a few times.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdsc
+from jaxdsc import montecarlo as mc
+
+ROOT = Path(__file__).resolve().parents[1]
+T_FINAL, DT = 0.2, 1e-3
+KW = dict(keep_worst=2, keep_random=4, record=("t", "z1", "v"), record_all=("z1",), return_params=True)
+UNC = mc.default_uncertainty()
+
+
+def _cli():
+    spec = importlib.util.spec_from_file_location("tuning_monte_carlo", ROOT / "tuning" / "monte_carlo.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return jaxdsc.presets.yue2017(dt=DT, t_final=T_FINAL)
+
+
+@pytest.fixture(scope="module")
+def shard_proc():
+    """The sharding check runs in a subprocess (XLA_FLAGS must be set before jax is imported);
+    it is started early, by the first fixture most tests use, so that its two compilations
+    overlap the ones of this process, and collected by test_sharded_equals_unsharded."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    p = subprocess.Popen([sys.executable, "-c", SHARD_SCRIPT], env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    yield p
+    if p.poll() is None:  # not collected (test deselected or failed early)
+        p.kill()
+        p.communicate()
+
+
+@pytest.fixture(scope="module")
+def base(sc, shard_proc):
+    return mc.run(sc, None, UNC, n=12, chunk=8, seed=3, **KW)
+
+
+def _assert_same_study(a: mc.Study, b: mc.Study) -> None:
+    for lab in a.labels:
+        for k in mc.METRICS:
+            np.testing.assert_array_equal(a.metrics[lab][k], b.metrics[lab][k], err_msg=k)
+        np.testing.assert_array_equal(a.records[lab]["z1"], b.records[lab]["z1"])
+        for (s1, i1, r1), (s2, i2, r2) in zip(a.kept[lab]["worst"], b.kept[lab]["worst"], strict=True):
+            assert (s1, i1) == (s2, i2)
+            np.testing.assert_array_equal(r1["z1"], r2["z1"])
+    for p in a.params:
+        np.testing.assert_array_equal(a.params[p], b.params[p])
+    assert a.summary == b.summary
+
+
+# ----------------------------------------------------------------------------------------------
+# determinism, chunking, compilation
+# ----------------------------------------------------------------------------------------------
+
+
+def test_same_seed_identical_and_no_recompilation(sc, base):
+    size = mc.run_chunk._cache_size()
+    again = mc.run(sc, None, UNC, n=12, chunk=8, seed=3, **KW)
+    _assert_same_study(base, again)
+    # 3 chunks, the last padded: still the one compiled program, and the first 12 samples agree
+    longer = mc.run(sc, None, UNC, n=20, chunk=8, seed=3, **KW)
+    assert mc.run_chunk._cache_size() == size
+    for k in mc.METRICS:
+        np.testing.assert_array_equal(longer.metrics["scenario"][k][:12], base.metrics["scenario"][k])
+    other = mc.run(sc, None, UNC, n=12, chunk=8, seed=4, **KW)
+    assert not np.array_equal(other.metrics["scenario"]["rms_z1"], base.metrics["scenario"]["rms_z1"])
+    assert mc.run_chunk._cache_size() == size
+    s = base.summary["scenario"]
+    assert s["n"] == 12 and s["n_diverged"] == 0
+    assert base.records["scenario"]["z1"].shape == (12, sc.config.n_records)
+    assert base.t.shape == (sc.config.n_records,) and base.t[-1] == pytest.approx(T_FINAL)
+    worst = base.kept["scenario"]["worst"]
+    late = base.metrics["scenario"]["rms_z1_late"]
+    assert [i for _, i, _ in worst] == list(np.argsort(-late)[:2])
+    assert [i for i, _ in base.kept["scenario"]["random"]] == sorted(i for i, _ in base.kept["scenario"]["random"])
+
+
+def test_chunked_equals_unchunked(sc, base):
+    one = mc.run(sc, None, UNC, n=12, chunk=16, seed=3, **KW)  # a single (padded) chunk
+    for k in ("rms_z1", "rms_z1_late", "max_z1_late", "max_v", "int_v2"):
+        np.testing.assert_allclose(one.metrics["scenario"][k], base.metrics["scenario"][k], rtol=1e-5, err_msg=k)
+    np.testing.assert_array_equal(one.metrics["scenario"]["diverged"], base.metrics["scenario"]["diverged"])
+    for p in base.params:  # the draws do not depend on the chunking at all
+        np.testing.assert_array_equal(one.params[p], base.params[p])
+
+
+def test_resume_from_saved_state_equals_uninterrupted(sc, base):
+    saved = {}
+
+    class Stop(Exception):
+        pass
+
+    def on_chunk(done, st):
+        buf = io.BytesIO()
+        np.savez(buf, **st)
+        saved["bytes"] = buf.getvalue()
+        raise Stop
+
+    with pytest.raises(Stop):
+        mc.run(sc, None, UNC, n=12, chunk=8, seed=3, on_chunk=on_chunk, **KW)
+    with np.load(io.BytesIO(saved["bytes"])) as z:
+        state = {k: z[k] for k in z.files}
+    assert int(state["next_chunk"]) == 1
+    resumed = mc.run(sc, None, UNC, n=12, chunk=8, seed=3, state=state, **KW)
+    _assert_same_study(base, resumed)
+    with pytest.raises(ValueError, match="different settings"):
+        mc.run(sc, None, UNC, n=12, chunk=8, seed=5, state=state, **KW)
+
+
+def test_sampled_params(sc, base):
+    for path, d in UNC.dists:
+        lo, hi = d.support()
+        nominal = np.asarray(mc._get(sc, path))
+        v = base.params[path]
+        assert v.shape == (12,) + nominal.shape
+        if d.mode == "scale":
+            v = v / nominal
+        elif d.mode == "offset":
+            v = v - nominal
+        assert np.all(v >= lo - 1e-6) and np.all(v <= hi + 1e-6), path
+    _, vals = mc.sample(sc, UNC, jnp.array([7, 2]), seed=3, return_params=True)
+    for p in UNC.paths:
+        np.testing.assert_array_equal(np.asarray(vals[p]), base.params[p][[7, 2]])
+    # adding an entry leaves the other entries' draws unchanged
+    more = mc.Uncertainty.from_dict({**UNC.to_dict(), "history": mc.uniform(-1e-3, 1e-3, "offset")})
+    _, vals2 = mc.sample(sc, more, jnp.array([7, 2]), seed=3, return_params=True)
+    for p in UNC.paths:
+        np.testing.assert_array_equal(np.asarray(vals2[p]), np.asarray(vals[p]))
+
+
+def test_literal_preset_diverges_counted_not_crashing():
+    lit = jaxdsc.presets.yue2017(literal=True, dt=DT, t_final=0.4)
+    st = mc.run(lit, None, UNC, n=8, chunk=8, seed=0)
+    m = st.metrics["scenario"]
+    assert m["diverged"].all()
+    for k in ("rms_z1", "rms_z1_late", "max_z1_late", "max_v", "int_v2", "t_diverged"):
+        assert np.all(np.isfinite(m[k])), k
+    assert np.all(m["t_diverged"] <= 0.4 + 1e-6)
+    s = st.summary["scenario"]
+    assert s["n_diverged"] == 8 and s["divergence_rate"] == 1.0
+    assert s["rms_z1_late"] is None and s["divergence_rate_ci95"][1] == 1.0
+    assert s["t_diverged"]["max"] <= 0.4 + 1e-6
+
+
+# ----------------------------------------------------------------------------------------------
+# invalid specifications
+# ----------------------------------------------------------------------------------------------
+
+
+def test_bad_distributions():
+    with pytest.raises(ValueError, match="negative width"):
+        mc.uniform(1.0, 0.5)
+    with pytest.raises(ValueError, match="std must be >= 0"):
+        mc.normal(0.0, -0.1)
+    with pytest.raises(ValueError, match="sigma must be >= 0"):
+        mc.lognormal(-0.1)
+    with pytest.raises(ValueError, match="finite"):
+        mc.uniform(0.0, math.inf)
+    with pytest.raises(ValueError, match="'kind' must be"):
+        mc.Uncertainty.from_dict({"x0": {"kind": "beta", "a": 1, "b": 2}})
+    with pytest.raises(ValueError, match="missing"):
+        mc.Uncertainty.from_dict({"x0": {"kind": "uniform", "low": 1.0}})
+    u = mc.Uncertainty.from_dict({"x0": {"kind": "normal", "mean": 0.0, "std": 1e-3}})
+    assert u.dists[0][1] == mc.normal(0.0, 1e-3)
+
+
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ({"params.coeffs.nope": mc.uniform(0.9, 1.1)}, "no key 'nope'"),
+        ({"params.hysteresis.gamma": mc.uniform(0.9, 1.1)}, "has no field 'gamma'"),
+        ({"gains.lam": mc.uniform(0.9, 1.1)}, "must start with one of"),
+        ({"params.hysteresis": mc.uniform(0.9, 1.1)}, "names a group"),
+        ({"params.coeffs.d11_off": mc.uniform(-1.05, 0.0, "offset")}, "goes negative"),
+        ({"params.coeffs.d11_off": mc.uniform(2.0, 2.0)}, "longer than the history buffer"),
+        ({"params.hysteresis.B1": mc.uniform(3.0, 3.5, "absolute")}, "c must be > B1"),
+    ],
+)
+def test_bad_specs_raise(sc, spec, match):
+    with pytest.raises(ValueError, match=match):
+        mc.Uncertainty.from_dict(spec).validate(sc)
+
+
+def test_run_refuses_bad_spec_before_simulating(sc):
+    unc = mc.Uncertainty.from_dict({**UNC.to_dict(), "params.coeffs.d11_off": mc.uniform(2.0, 2.0)})
+    size = mc.run_chunk._cache_size()
+    with pytest.raises(ValueError, match="longer than the history buffer"):
+        mc.run(sc, None, unc, n=4, chunk=4)
+    assert mc.run_chunk._cache_size() == size
+
+
+def test_negative_delay_on_a_longer_horizon(sc):
+    # d11 = d11_amp sin t (offset removed) goes negative once t > pi
+    unc = mc.Uncertainty.from_dict({"params.coeffs.d11_off": mc.uniform(-1.0, 0.0, "offset")})
+    unc.validate(sc)  # on [0, 0.2] s the delay stays >= 0
+    with pytest.raises(ValueError, match="discrete delay 0 .* goes negative"):
+        unc.validate(sc.with_config(t_final=4.0))
+
+
+def test_corner_error_names_a_corner(sc):
+    unc = mc.Uncertainty.from_dict({"params.hysteresis.B1": mc.uniform(3.0, 3.5, "absolute")})
+    with pytest.raises(ValueError, match=r"params.hysteresis.B1 = 3.5"):
+        unc.validate(sc)
+
+
+def test_chunk_check_catches_bad_samples(sc):
+    s = jaxdsc.scenario.as_float(sc)
+    bad = s.replace(params=s.params.replace(hysteresis=s.params.hysteresis.replace(B1=jnp.asarray(4.0))))
+    with pytest.raises(ValueError, match="sample 6: params.hysteresis: c must be > B1"):
+        mc._check_chunk(jaxdsc.stack([s, bad]), np.array([5, 6]))
+
+
+def test_bad_run_arguments(sc):
+    for kw, match in [({"n": 0}, "n must be"), ({"chunk": 0}, "chunk must be"), ({"seed": -1}, "seed must be"),
+                      ({"keep_worst": -1}, "keep_worst"), ({"record": ("nope",), "keep_worst": 1}, "record field")]:
+        args = {"n": 4, "chunk": 4, **kw}
+        with pytest.raises(ValueError, match=match):
+            mc.run(sc, None, UNC, **args)
+    g = sc.gains.replace(lam=jnp.asarray([-1.0, 300.0]))
+    with pytest.raises(ValueError, match="design 'bad': gains.lam must be > 0"):
+        mc.run(sc, {"bad": g}, UNC, n=4, chunk=4)
+
+
+# ----------------------------------------------------------------------------------------------
+# statistics
+# ----------------------------------------------------------------------------------------------
+
+
+def test_summarize_against_numpy():
+    rng = np.random.default_rng(0)
+    n = 50
+    m = {k: rng.lognormal(size=n) for k in mc.SUMMARY_METRICS}
+    div = np.zeros(n, bool)
+    div[[3, 17, 40]] = True
+    m["diverged"] = div
+    m["t_diverged"] = np.where(div, [0.1 * i for i in range(n)], np.inf)
+    s = mc.summarize(m)
+    assert s["n"] == 50 and s["n_diverged"] == 3 and s["divergence_rate"] == pytest.approx(0.06)
+    for k in mc.SUMMARY_METRICS:
+        x = m[k][~div]
+        assert s[k]["mean"] == pytest.approx(x.mean(), rel=1e-12)
+        for q in (5, 50, 95, 99):
+            assert s[k][f"p{q}"] == pytest.approx(np.percentile(x, q), rel=1e-12)
+        assert s[k]["max"] == x.max()
+    assert s["t_diverged"] == {"min": pytest.approx(0.3), "p50": pytest.approx(1.7), "max": pytest.approx(4.0)}
+    none = mc.summarize({**m, "diverged": np.zeros(n, bool)})
+    assert none["n_diverged"] == 0 and none["t_diverged"] is None and none["divergence_rate_ci95"][0] == 0.0
+
+
+def test_wilson_interval():
+    z = 1.959964
+    lo, hi = mc._wilson(0, 20)
+    assert lo == 0.0 and hi == pytest.approx(z * z / (20 + z * z))
+    assert mc._wilson(20, 20) == pytest.approx((20 / (20 + z * z), 1.0))
+    assert mc._wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    for k, n in [(1, 7), (3, 10), (50, 1000), (999, 1000)]:
+        lo, hi = mc._wilson(k, n)
+        assert 0.0 <= lo < k / n < hi <= 1.0
+        lo2, hi2 = mc._wilson(n - k, n)
+        assert (lo, hi) == pytest.approx((1 - hi2, 1 - lo2))
+    assert np.diff([mc._wilson(10 * m, 100 * m)[1] - mc._wilson(10 * m, 100 * m)[0] for m in (1, 4, 16)]).max() < 0
+    assert all(math.isnan(v) for v in mc._wilson(0, 0))
+
+
+# ----------------------------------------------------------------------------------------------
+# sharding (4 host devices, in a subprocess: XLA_FLAGS must be set before jax is imported)
+# ----------------------------------------------------------------------------------------------
+
+SHARD_SCRIPT = textwrap.dedent(
+    """
+    import jax, numpy as np
+    import jaxdsc
+    from jaxdsc import montecarlo as mc
+    assert jax.local_device_count() == 4, jax.devices()
+    sc = jaxdsc.presets.yue2017(dt=1e-3, t_final=0.2)
+    unc = mc.default_uncertainty()
+    # 6 chunks of 4: two sharded calls (4 + 2 chunks, the second padded), one compile
+    kw = dict(n=22, chunk=4, seed=1, keep_worst=2, keep_random=3, record=("t", "z1"))
+    a = mc.run(sc, None, unc, **kw)
+    size = mc.run_chunk._cache_size()
+    calls = []
+    b = mc.run(sc, None, unc, shard=True, progress=lambda d, t: calls.append((d, t)), **kw)
+    assert calls == [(4, 6), (6, 6)], calls
+    assert mc.run_chunk._cache_size() == size + 1  # one more program (the sharded one), not one per call
+    for k in mc.METRICS:
+        np.testing.assert_array_equal(a.metrics["scenario"][k], b.metrics["scenario"][k], err_msg=k)
+    for (s1, i1, r1), (s2, i2, r2) in zip(a.kept["scenario"]["worst"], b.kept["scenario"]["worst"], strict=True):
+        assert (s1, i1) == (s2, i2)
+        np.testing.assert_array_equal(r1["z1"], r2["z1"])
+    for (i1, r1), (i2, r2) in zip(a.kept["scenario"]["random"], b.kept["scenario"]["random"], strict=True):
+        assert i1 == i2
+        np.testing.assert_array_equal(r1["z1"], r2["z1"])
+    assert a.summary == b.summary
+    # a sharded study stopped after its first call resumes unsharded to the same end
+    class Stop(Exception):
+        pass
+    saved = {}
+    def stop(done, st):
+        saved.update({k: np.array(v) for k, v in st.items()})
+        raise Stop
+    try:
+        mc.run(sc, None, unc, shard=True, on_chunk=stop, **kw)
+    except Stop:
+        pass
+    c = mc.run(sc, None, unc, state=saved, **kw)
+    for k in mc.METRICS:
+        np.testing.assert_array_equal(a.metrics["scenario"][k], c.metrics["scenario"][k], err_msg=k)
+    print("SHARD-OK")
+    """
+)
+
+
+def test_sharded_equals_unsharded(shard_proc):
+    out, err = shard_proc.communicate(timeout=600)
+    assert shard_proc.returncode == 0 and "SHARD-OK" in out, out + err
+
+
+# ----------------------------------------------------------------------------------------------
+# the command line
+# ----------------------------------------------------------------------------------------------
+
+
+def _png_ok(path: Path) -> bool:
+    data = path.read_bytes()
+    return data[:8] == b"\x89PNG\r\n\x1a\n" and data[-8:-4] == b"IEND"
+
+
+def test_cli_end_to_end_and_resume(tmp_path, base):
+    cli = _cli()
+    gains = tmp_path / "gains.json"
+    gains.write_text(json.dumps({"tuned": {"lam": [250.0, 280.0], "tau": [0.3]}, "history": []}))
+    common = ["--n", "12", "--chunk", "8", "--seed", "3", "--t-final", str(T_FINAL), "--dt", str(DT),
+              "--envelope-dt", "0.01", "--keep-worst", "2", "--keep-random", "4", "--gains", str(gains), "-q"]
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert cli.main(common + ["--out", str(full)]) == 0
+    # an interrupted study (stopped after its first checkpoint) ...
+    assert cli.main(common + ["--out", str(part), "--stop-after-chunks", "1"]) == 3
+    assert (part / "checkpoint.npz").exists() and not (part / "summary.json").exists()
+    assert cli.main(common + ["--out", str(part)]) == 2  # refuses to overwrite without --resume/--force
+    # ... continued with --resume ends exactly like the uninterrupted one
+    assert cli.main(common + ["--out", str(part), "--resume"]) == 0
+    s_full = json.loads((full / "summary.json").read_text())
+    s_part = json.loads((part / "summary.json").read_text())
+    assert s_full == s_part
+    for lab in ("paper", "tuned"):
+        with np.load(full / f"metrics_{lab}.npz") as a, np.load(part / f"metrics_{lab}.npz") as b:
+            assert set(a.files) == {"index", *mc.METRICS}
+            for k in a.files:
+                np.testing.assert_array_equal(a[k], b[k])
+    # the CLI's paper design is the library run on the same samples (common random numbers)
+    with np.load(full / "metrics_paper.npz") as a:
+        for k in mc.METRICS:
+            np.testing.assert_array_equal(a[k], base.metrics["scenario"][k])
+    for name in ("summary.json", "params.npz", "kept_paper.npz", "kept_tuned.npz", "envelopes.npz",
+                 "checkpoint.npz", "envelope.png", "histograms.png", "scatter.png"):
+        assert (full / name).exists(), name
+    for name in ("envelope.png", "histograms.png", "scatter.png"):
+        assert _png_ok(full / name), name
+    assert s_full["study"]["designs"] == ["paper", "tuned"]
+    assert set(s_full["designs"]) == {"paper", "tuned"} and s_full["designs"]["paper"]["n"] == 12
+    assert "tuned_vs_paper" in s_full["paired"]
+    assert s_full["envelope"] == {"source": "all samples", "n_used": {"paper": 12, "tuned": 12}}
+    most = s_full["sensitivity"]["paper"]["most_influential"]
+    assert most["param"].split("[")[0] in UNC.paths
+    corr = s_full["sensitivity"]["paper"]["correlations"]
+    assert most["abs_max"] == max(max(abs(v["pearson"]), abs(v["spearman"])) for v in corr.values())
+    with np.load(full / "envelopes.npz") as e, np.load(full / "params.npz") as p:
+        assert e["t"].shape == (21,) and np.all(e["paper_p5"] <= e["paper_p50"])
+        assert np.all(e["paper_p50"] <= e["paper_p95"])
+        np.testing.assert_array_equal(p["params.hysteresis.B1"], base.params["params.hysteresis.B1"])
+    with np.load(full / "kept_tuned.npz") as k:
+        assert k["worst_z1"].shape == (2, 21) and k["random_ids"].shape == (4,)
+
+
+def test_cli_spearman_and_bad_inputs(tmp_path, sc):
+    cli = _cli()
+    x = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert cli.spearman(x, x**3) == pytest.approx(1.0)
+    assert cli.spearman(x, -x) == pytest.approx(-1.0)
+    np.testing.assert_allclose(cli._rankdata(np.array([3.0, 1.0, 3.0, 2.0])), [2.5, 0.0, 2.5, 1.0])
+    assert cli.auto_envelope_dt(50.0, 2.5e-4) == pytest.approx(0.1)
+    assert cli.auto_envelope_dt(0.2, 1e-3) == pytest.approx(1e-3)
+    toml = tmp_path / "bad.toml"
+    toml.write_text('["params.hysteresis.B1"]\nkind = "uniform"\nlow = 3.0\nhigh = 3.5\nmode = "absolute"\n')
+    args = ["--n", "4", "--t-final", str(T_FINAL), "--dt", str(DT), "-q", "--out", str(tmp_path / "o")]
+    assert cli.main(args + ["--uncertainty", str(toml)]) == 2
+    assert cli.main(args + ["--envelope-dt", "0.0015"]) == 2
+    g = tmp_path / "g.json"
+    g.write_text(json.dumps({"tuned": {"lam": [1.0, 2.0], "nope": 1}}))
+    assert cli.main(args + ["--gains", str(g)]) == 2
+    r = subprocess.run([sys.executable, str(ROOT / "tuning" / "monte_carlo.py"), "--help"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0 and "--resume" in r.stdout and "--stop-after-chunks" not in r.stdout

@@ -1,0 +1,175 @@
+"""The gain-tuning command line (tuning/optimize_gains.py): outputs, checkpoint and resume.
+
+Tiny settings (0.2 s horizons, dt 1e-3, 2 plants, 3 iterations).  All runs share one process,
+so the compiled programs (tune.batch_value_and_grad / batch_cost are cached per gain space,
+sim.rollout per static configuration) are built once for the whole module.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import pickle
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# forward mode on two gains compiles in about half the time of the default reverse mode on seven
+# (forward == reverse is tests/test_tune.py's business; here only the command line is tested)
+TUNED = ["lam", "tau"]
+TINY = ["--horizon", "0.2", "--dt", "1e-3", "--batch", "2", "--eval-horizon", "0.2", "--eval-dt", "1e-3",
+        "--eval-batch", "2", "--seed", "3", "--mode", "forward", "--tune", ",".join(TUNED), "--quiet"]
+
+
+def _load_cli():
+    spec = importlib.util.spec_from_file_location("optimize_gains", ROOT / "tuning" / "optimize_gains.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+cli = _load_cli()
+
+
+def _json(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def _log(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory) -> Path:
+    """An uninterrupted 3-iteration run with the random-search baseline."""
+    out = tmp_path_factory.mktemp("full")
+    assert cli.main([*TINY, "--iters", "3", "--baseline", "--out", str(out)]) == 0
+    return out
+
+
+def test_outputs_and_gains_json(full_run: Path) -> None:
+    for name in ("checkpoint.pkl", "log.jsonl", "gains.json", "tracking_error.png", "control.png"):
+        assert (full_run / name).is_file() and (full_run / name).stat().st_size > 0, name
+    assert not list(full_run.glob(".*.tmp")), "temporary files left behind"
+    assert (full_run / "tracking_error.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    d = _json(full_run / "gains.json")
+    names = TUNED
+    assert d["tuned_names"] == names
+    assert set(d["tuned"]) == set(d["paper"])  # every Gains field
+    for n in names:  # tuned gains are inside their bounds
+        lo, hi = d["settings"]["bounds"][n]
+        vals = d["tuned"][n] if isinstance(d["tuned"][n], list) else [d["tuned"][n]]
+        assert all(lo < v < hi for v in vals)
+    for n in set(d["paper"]) - set(names):  # untouched gains keep the paper's values
+        assert d["tuned"][n] == d["paper"][n]
+    assert d["paper"]["lam"] == pytest.approx([299.0, 300.0])
+
+    opt = d["optimisation"]
+    assert opt["iterations"] == 3 and opt["stopped_by"] == "iters"
+    log = _log(full_run / "log.jsonl")
+    assert [r["iter"] for r in log] == [0, 1, 2]
+    assert opt["best_train_cost"] == min(r["cost"] for r in log)
+    assert opt["initial_train_cost"] == log[0]["cost"]
+    for split in ("train", "heldout"):
+        for label in ("paper", "tuned", "baseline"):
+            m = d["costs"][split][label]
+            assert math.isfinite(m["cost"]) and m["cost"] > 0
+            assert m["rms_z1"] > 0 and m["max_v"] > 0 and m["n"] == 2
+            assert set(m) >= {"track", "late", "effort", "chatter", "sat", "n_diverged"}
+    # the evaluation of the tuned gains on the training batch reproduces the best training cost
+    assert d["costs"]["train"]["tuned"]["cost"] == pytest.approx(opt["best_train_cost"], rel=1e-3)
+    assert d["costs"]["train"]["tuned"]["cost"] <= d["costs"]["train"]["paper"]["cost"] * (1 + 1e-6)
+    for label in ("paper", "tuned"):
+        assert set(d["nominal"][label]) >= {"cost", "chatter", "rms_z1", "max_v", "diverged"}
+
+    sims = d["simulations"]
+    # forward mode: per plant and iteration one plain simulation plus one carrying the tangents
+    assert sims["gradient"]["iterations"] == 3 and sims["gradient"]["simulations"] == 3 * 2 * 2
+    assert sims["baseline"]["batch_cost_evaluations"] == 3 and sims["baseline"]["simulations"] == 3 * 2
+    assert len(d["baseline_trace"]) == 3 and d["baseline_trace"] == sorted(d["baseline_trace"], reverse=True)
+
+    s = d["settings"]
+    assert (s["preset"], s["batch"], s["horizon"], s["dt"], s["seed"], s["iters"]) == ("yue2017", 2, 0.2, 1e-3, 3, 3)
+    assert s["eval_seed"] == 3 + 1000 and s["schedule_iters"] == 3
+    assert s["weights"] == {"track": 1.0, "late": 0.0, "effort": 0.1, "chatter": 1.0, "sat": 1.0, "v_limit": 25.0}
+    for k in ("jaxdsc", "jax", "optax", "python"):
+        assert d["versions"][k]
+    assert d["timestamps"]["started"] <= d["timestamps"]["finished"]
+
+    ck = pickle.loads((full_run / "checkpoint.pkl").read_bytes())
+    assert ck["state"]["it"] == 3 and len(ck["log"]) == 3
+
+
+def test_resume_after_growing_iters_matches_uninterrupted(full_run: Path, tmp_path: Path) -> None:
+    # "interrupted" after 2 iterations; the schedule length is fixed at the final 3 up front
+    assert cli.main([*TINY, "--iters", "2", "--schedule-iters", "3", "--out", str(tmp_path)]) == 0
+    assert [r["iter"] for r in _log(tmp_path / "log.jsonl")] == [0, 1]
+    assert pickle.loads((tmp_path / "checkpoint.pkl").read_bytes())["state"]["it"] == 2
+    # --iters grows on resume; the schedule length comes from the checkpoint
+    assert cli.main([*TINY, "--iters", "3", "--resume", "--out", str(tmp_path)]) == 0
+    full, res = _json(full_run / "gains.json"), _json(tmp_path / "gains.json")
+    assert res["tuned"] == full["tuned"]
+    assert res["optimisation"]["best_train_cost"] == full["optimisation"]["best_train_cost"]
+    log_full, log_res = _log(full_run / "log.jsonl"), _log(tmp_path / "log.jsonl")
+    assert [r["iter"] for r in log_res] == [0, 1, 2]  # no duplicated rows
+    assert [(r["cost"], r["grad_norm"], r["gains"]) for r in log_res] == [
+        (r["cost"], r["grad_norm"], r["gains"]) for r in log_full]
+    assert len(res["timestamps"]["sessions"]) == 2
+    assert res["simulations"]["gradient"]["iterations_this_session"] == 1
+
+
+def test_resume_after_keyboard_interrupt_matches_uninterrupted(full_run: Path, tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    real = cli.write_log
+
+    def interrupt_after_two(path, rows):  # Ctrl-C right after iteration 2 was checkpointed
+        real(path, rows)
+        if len(rows) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "write_log", interrupt_after_two)
+    assert cli.main([*TINY, "--iters", "3", "--out", str(tmp_path)]) == 130
+    assert not (tmp_path / "gains.json").exists()
+    monkeypatch.setattr(cli, "write_log", real)
+    assert cli.main([*TINY, "--iters", "3", "--resume", "--out", str(tmp_path)]) == 0
+    assert _json(tmp_path / "gains.json")["tuned"] == _json(full_run / "gains.json")["tuned"]
+    assert [r["iter"] for r in _log(tmp_path / "log.jsonl")] == [0, 1, 2]
+
+
+def test_resume_refuses_changed_settings(full_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    before = (full_run / "checkpoint.pkl").read_bytes()
+    assert cli.main([*TINY, "--iters", "3", "--lr", "0.1", "--resume", "--out", str(full_run)]) == 2
+    assert "lr: checkpoint 0.05, now 0.1" in capsys.readouterr().err
+    assert cli.main([*TINY, "--iters", "3", "--tune", "lam", "--resume", "--out", str(full_run)]) == 2
+    assert cli.main([*TINY, "--iters", "3", "--mode", "reverse", "--resume", "--out", str(full_run)]) == 2
+    assert cli.main([*TINY, "--iters", "3", "--schedule-iters", "5", "--resume", "--out", str(full_run)]) == 2
+    assert cli.main([*TINY, "--iters", "2", "--resume", "--out", str(full_run)]) == 2  # behind the checkpoint
+    # a fresh start into a directory holding a checkpoint needs --force
+    assert cli.main([*TINY, "--iters", "3", "--out", str(full_run)]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (full_run / "checkpoint.pkl").read_bytes() == before
+
+
+def test_resume_without_checkpoint_and_bad_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main([*TINY, "--resume", "--out", str(tmp_path / "none")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--tune", "lam,bogus"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit):
+        cli.main(["--batch", "0"])
+    assert cli.main([*TINY, "--horizon", "0.205", "--out", str(tmp_path / "x")]) == 2  # not on the record grid
+
+
+def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for opt in ("--preset", "--iters", "--batch", "--horizon", "--dt", "--eval-horizon", "--eval-dt", "--eval-batch",
+                "--seed", "--w-track", "--w-late", "--w-effort", "--w-chatter", "--w-sat", "--v-limit", "--tune",
+                "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet", "--schedule-iters"):
+        assert opt in text, opt

@@ -676,7 +676,7 @@ def run(
     need_rec = keep_worst > 0 or keep_random > 0
     rec_keep = tuple(dict.fromkeys(record)) if need_rec else ()
     rec_all = tuple(dict.fromkeys(record_all))
-    rec = tuple(dict.fromkeys(rec_keep + rec_all + (("t",) if (rec_keep or rec_all) else ())))
+    rec = tuple(dict.fromkeys(rec_keep + rec_all + (("t",) if (need_rec or rec_all) else ())))
     bad = set(rec) - set(sim.RECORD_FIELDS)
     if bad:
         raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(sim.RECORD_FIELDS)}")

@@ -169,15 +169,21 @@ class GainSpace:
 def batch_value_and_grad(
     space: GainSpace,
     mode: str = "reverse",
+    objective: str = "mean",
 ) -> Callable[[dict[str, Array], Scenario, CostWeights], tuple[Array, dict[str, Array], dict[str, Array]]]:
     """A jitted ``f(u, batch, weights) -> (mean J, mean grad wrt u, per-sample aux)``.
 
     Each sample's value and gradient is computed on its own (vmap of value_and_grad), and a
     diverged or non-finite sample contributes its constant cost and a zero gradient.
     mode: 'reverse' (nested checkpointing) or 'forward' (jacfwd; for a few gains).
+    objective: 'mean' — the gradient of mean J; 'log' — the gradient of mean log J (each
+    sample's gradient divided by its J), which keeps one badly-behaved plant whose J is 100×
+    the others' from dictating the step.  The returned value is mean J either way.
     """
     if mode not in ("reverse", "forward"):
         raise ValueError(f"mode must be 'reverse' or 'forward' (got {mode!r})")
+    if objective not in ("mean", "log"):
+        raise ValueError(f"objective must be 'mean' or 'log' (got {objective!r})")
 
     def one(u: dict[str, Array], sc: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array]]:
         g = space.to_gains(u, sc.gains)
@@ -205,6 +211,8 @@ def batch_value_and_grad(
                 0.0, gr),
             grad,
         )
+        if objective == "log":
+            grad = jax.tree.map(lambda gr: gr / j[(...,) + (None,) * (gr.ndim - 1)], grad)
         return jnp.mean(j), jax.tree.map(lambda gr: jnp.mean(gr, axis=0), grad), dict(aux, cost=j)
 
     return jax.jit(f)
@@ -265,6 +273,7 @@ def optimize(
     patience: int = 20,
     mode: str = "reverse",
     callback: Callable[[TuneState, dict[str, float]], None] | None = None,
+    objective: str = "mean",
 ) -> TuneState:
     """Run (or continue) the optimisation from ``state`` up to ``iters`` iterations.
 
@@ -272,7 +281,7 @@ def optimize(
     batch cost.  ``callback(state, row)`` runs after each iteration (checkpointing, progress).
     Deterministic: the same inputs give the same iterates (so a resumed run ends identically).
     """
-    vg = batch_value_and_grad(space, mode)
+    vg = batch_value_and_grad(space, mode, objective)
     while state.it < iters and state.stale < patience:
         j, grad, aux = vg(state.u, train, weights)
         j = float(j)

@@ -2,7 +2,7 @@
 
 Reports, on this machine: compile time and wall time (after compile) of the default 50 s run;
 batched throughput in closed-loop steps per second for B = 1, 64, 1024, 4096 (short horizon,
-after compile; one jitted vmapped scan, nothing recorded).
+after compile; one jitted batch-last scan, ``sim.simulate_batch`` as used by ``rollout_batch``, nothing recorded).
 
     python benchmarks/bench_core.py [--quick]
 """
@@ -49,7 +49,7 @@ def main() -> None:
     thr = []
     for b in [int(x) for x in args.batches.split(",")]:
         batch = scenario.as_float(jaxdsc.stack([short] * b)) if b > 1 else short
-        fn = jax.jit(jax.vmap(lambda s: sim.simulate(s, ()).integrals.iz1)) if b > 1 else jax.jit(
+        fn = jax.jit(lambda s: sim.simulate_batch(s, ()).integrals.iz1) if b > 1 else jax.jit(
             lambda s: sim.simulate(s, ()).integrals.iz1)
         t0 = time.perf_counter()
         c = fn.lower(batch).compile()

@@ -59,7 +59,7 @@ CLIP = 1.0  # global-norm gradient clipping of tune.make_optimizer
 RECORD = ("t", "z1", "v", "valid")
 
 # Settings that define the sequence of iterates: a resumed run must match them exactly.
-TRAIN_KEYS = ("preset", "batch", "horizon", "dt", "seed", "weights", "tune", "lr", "mode", "patience",
+TRAIN_KEYS = ("preset", "batch", "horizon", "dt", "seed", "weights", "tune", "lr", "mode", "objective", "patience",
               "schedule_iters", "clip", "heldout_seed_offset")
 
 # CLI option -> CostWeights field
@@ -183,6 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "still follow the iterates of one uninterrupted run")
     o.add_argument("--mode", choices=("reverse", "forward"), default="reverse",
                    help="gradient mode: reverse (nested checkpointing) or forward (jacfwd; for a few gains)")
+    o.add_argument("--objective", choices=("log", "mean"), default="log",
+                   help="gradient of mean log J (robust when one plant's J dwarfs the others') or of mean J")
     o.add_argument("--patience", type=_positive_int, default=20, metavar="N",
                    help="early stop after N iterations without a 0.1%% improvement of the best batch cost")
     o.add_argument("--baseline", action="store_true",
@@ -508,6 +510,7 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
         "tune": list(args.tune),
         "lr": args.lr,
         "mode": args.mode,
+        "objective": args.objective,
         "patience": args.patience,
         "schedule_iters": args.schedule_iters,
         "clip": CLIP,
@@ -639,7 +642,7 @@ def run(args: argparse.Namespace) -> int:
     t_iter = [time.perf_counter()]
     try:
         state = tune.optimize(space, train, weights, args.iters, opt, state, patience=args.patience,
-                              mode=args.mode, callback=checkpoint)
+                              mode=args.mode, callback=checkpoint, objective=args.objective)
     except KeyboardInterrupt:
         progress.close()
         print(f"\ninterrupted; {ck_path} holds {saved_it[0]} iteration(s) — rerun with --resume to continue",

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -16,29 +15,11 @@ from typing import Any
 
 import numpy as np
 
+from ._cli import nonneg_float as _nonneg_float
+from ._cli import positive_float as _positive_float
 from ._io import atomic_write_text
 
 PROG = "python -m jaxdsc"
-
-
-def _positive_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(x) or x <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0 (got {text!r})")
-    return x
-
-
-def _nonneg_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(x) or x < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (got {text!r})")
-    return x
 
 
 def _formats(text: str) -> list[str]:

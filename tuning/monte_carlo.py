@@ -47,6 +47,8 @@ from typing import Any
 
 import numpy as np
 
+from jaxdsc._cli import positive_float as _positive_float
+
 PROG = "tuning/monte_carlo.py"
 CHECKPOINT = "checkpoint.npz"
 FORMATS = ("png", "pdf", "svg")
@@ -59,16 +61,6 @@ class _Stopped(Exception):
 # ----------------------------------------------------------------------------------------------
 # argument parsing
 # ----------------------------------------------------------------------------------------------
-
-
-def _positive_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(x) or x <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0 (got {text!r})")
-    return x
 
 
 def _int_at_least(lo: int):  # noqa: ANN202

@@ -47,6 +47,10 @@ from typing import Any
 
 import numpy as np
 
+from jaxdsc._cli import nonneg_float as _nonneg_float
+from jaxdsc._cli import positive_float as _positive_float
+from jaxdsc._cli import positive_int as _positive_int
+
 PROG = "optimize_gains.py"
 FORMAT = 1
 CHECKPOINT = "checkpoint.pkl"
@@ -74,36 +78,6 @@ class SettingsError(Exception):
 # ----------------------------------------------------------------------------------------------
 # argument parsing
 # ----------------------------------------------------------------------------------------------
-
-
-def _positive_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(x) or x <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0 (got {text!r})")
-    return x
-
-
-def _nonneg_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(x) or x < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (got {text!r})")
-    return x
-
-
-def _positive_int(text: str) -> int:
-    try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if x <= 0:
-        raise argparse.ArgumentTypeError(f"must be an integer > 0 (got {text!r})")
-    return x
 
 
 def _gain_names(text: str) -> tuple[str, ...]:

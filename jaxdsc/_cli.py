@@ -1,0 +1,40 @@
+"""argparse ``type=`` helpers shared by the command-line tools (clear messages, finite values)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def positive_float(text: str) -> float:
+    """A finite float > 0."""
+    x = _number(text)
+    if not math.isfinite(x) or x <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0 (got {text!r})")
+    return x
+
+
+def nonneg_float(text: str) -> float:
+    """A finite float >= 0."""
+    x = _number(text)
+    if not math.isfinite(x) or x < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (got {text!r})")
+    return x
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1."""
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if x < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1 (got {text!r})")
+    return x

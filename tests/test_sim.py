@@ -154,3 +154,21 @@ def test_record_subset_and_integrals_only():
     assert r0.z1 is None and float(r0.integrals.iv2) > 0
     with pytest.raises(ValueError, match="unknown record field"):
         jaxdsc.rollout(sc, record=("nope",))
+
+
+def test_no_buffer_copies_in_the_loop():
+    # PERF_NOTES 1/5: the ring buffer must be updated in place (write first, then read); a
+    # buffer-sized copy in the compiled loop is the regression that makes long delays O(L) per step
+    base = jaxdsc.presets.yue2017(t_final=0.1, dt=1e-3)
+    L = scenario.history_length(base)
+    for batch_size in (1, 4):
+        if batch_size == 1:
+            txt = jax.jit(lambda s: sim.simulate(s, ())).lower(scenario.as_float(base)).compile().as_text()
+            shape = f"f32[4,{L}]"
+        else:
+            b = scenario.as_float(jaxdsc.stack([base] * batch_size))
+            txt = jax.jit(lambda s: sim.simulate_batch(s, ())).lower(b).compile().as_text()
+            shape = f"f32[4,{L},{batch_size}]"
+        copies = [ln for ln in txt.splitlines() if " copy(" in ln and shape in ln.split("=")[1].split(" copy(")[0]]
+        assert not copies, copies[:3]
+        assert shape in txt  # the buffer is really there

@@ -461,7 +461,9 @@ class Study:
 
 
 def _simulate_chunk(batch: Scenario, gains: Gains, record: tuple[str, ...]) -> tuple[dict[str, Array], dict]:
-    res = jax.vmap(lambda s: sim.simulate(s.replace(gains=gains), record))(batch)
+    n = jax.tree.leaves(batch)[0].shape[0]
+    per_sample = jax.tree.map(lambda g: jnp.broadcast_to(g, (n,) + jnp.shape(g)), gains)
+    res = sim.simulate_batch(batch.replace(gains=per_sample), record)  # batch-last scan (sim.py)
     return metrics_from(res, batch.config), {f: getattr(res, f) for f in record}
 
 

@@ -11,13 +11,13 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from ._cli import nonneg_float as _nonneg_float
 from ._cli import positive_float as _positive_float
 from ._io import atomic_write_text
+from ._io import json_default as _json_default
 
 PROG = "python -m jaxdsc"
 
@@ -84,14 +84,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _json_default(x: Any) -> Any:
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:

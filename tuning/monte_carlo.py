@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from jaxdsc._cli import positive_float as _positive_float
+from jaxdsc._io import json_default as _json_default
 
 PROG = "tuning/monte_carlo.py"
 CHECKPOINT = "checkpoint.npz"
@@ -129,14 +130,6 @@ def build_parser() -> argparse.ArgumentParser:
 # ----------------------------------------------------------------------------------------------
 
 
-def _json_default(x: Any) -> Any:
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
 def _clean(x: Any) -> Any:

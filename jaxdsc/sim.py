@@ -344,12 +344,12 @@ def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Arra
     for f in fields:
         val = allf[f]
         if f not in ("t", "valid"):
-            val = jnp.nan_to_num(val, nan=0.0, posinf=bound_of(sc), neginf=-bound_of(sc))
+            val = jnp.nan_to_num(val, nan=0.0, posinf=_bound(sc), neginf=-_bound(sc))
         out[f] = val
     return out
 
 
-def bound_of(sc: Scenario) -> float:
+def _bound(sc: Scenario) -> float:
     return float(sc.config.divergence_bound)
 
 

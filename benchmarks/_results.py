@@ -8,6 +8,7 @@ import os
 import platform
 import resource
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -35,6 +36,17 @@ def machine() -> str:
         f"{sys.version.split()[0]} · jax {jax.__version__} · optax {optax.__version__} · "
         f"{'float64' if jax.config.jax_enable_x64 else 'float32'}"
     )
+
+
+def timed(fn, *args, reps: int = 2) -> float:  # noqa: ANN001
+    """Best wall time (s) of ``fn(*args)`` over ``reps`` runs, after one warm-up run."""
+    jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def peak_rss_mb() -> float:

@@ -13,20 +13,10 @@ import argparse
 import time
 
 import jax
-from _results import machine, write_section  # noqa: I001
+from _results import machine, timed, write_section  # noqa: I001
 
 import jaxdsc
 from jaxdsc import scenario, sim
-
-
-def timed(fn, *args, reps: int = 2) -> float:
-    jax.block_until_ready(fn(*args))
-    best = float("inf")
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def main() -> None:

@@ -14,9 +14,8 @@ from __future__ import annotations
 import argparse
 import time
 
-import jax
 import jax.numpy as jnp
-from _results import machine, write_section  # noqa: I001
+from _results import machine, timed, write_section  # noqa: I001
 
 import jaxdsc
 from jaxdsc import montecarlo, scenario, tune
@@ -35,10 +34,7 @@ def measure(b: int, horizon: float, modes: tuple[str, ...]) -> list[str]:
     rows = []
     fwd = tune.batch_cost(space)
     c = fwd.lower(u, batch, w).compile()
-    jax.block_until_ready(c(u, batch, w))
-    t0 = time.perf_counter()
-    jax.block_until_ready(c(u, batch, w))
-    t_f = time.perf_counter() - t0
+    t_f = timed(c, u, batch, w, reps=1)
     mem_f = c.memory_analysis().temp_size_in_bytes / 1e9
     rows.append(f"| {b} | {horizon:g} | forward cost | {t_f:.3f} | 1.0 | {mem_f:.3f} |")
     for mode in modes:
@@ -46,10 +42,7 @@ def measure(b: int, horizon: float, modes: tuple[str, ...]) -> list[str]:
         t0 = time.perf_counter()
         cg = vg.lower(u, batch, w).compile()
         tc = time.perf_counter() - t0
-        jax.block_until_ready(cg(u, batch, w))
-        t0 = time.perf_counter()
-        jax.block_until_ready(cg(u, batch, w))
-        t_g = time.perf_counter() - t0
+        t_g = timed(cg, u, batch, w, reps=1)
         mem = cg.memory_analysis().temp_size_in_bytes / 1e9
         rows.append(f"| {b} | {horizon:g} | {mode} gradient (compile {tc:.1f} s) | {t_g:.3f} | {t_g / t_f:.1f} | {mem:.3f} |")
         print(rows[-1], flush=True)

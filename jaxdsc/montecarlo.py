@@ -43,7 +43,7 @@ import numpy as np
 
 from . import sim
 from .controller import Gains
-from .scenario import Scenario, as_float, validate
+from .scenario import Scenario, as_float, delay_range, validate
 
 Array = jax.Array
 
@@ -491,30 +491,6 @@ def _replicated(sharding: Any) -> Any:
     return NamedSharding(sharding.mesh, PartitionSpec())
 
 
-@functools.partial(jax.jit, static_argnames=("plant", "steps", "dt"))
-def _delay_range(coeffs: Any, plant: Any, steps: int, dt: float) -> tuple[Array, Array]:
-    """Per-sample (min, max) over the step grid of every delay channel: (B, n_ch) each."""
-    blk = 1024
-    n_blk = steps // blk + 1
-
-    def delays(c: Any, t: Array) -> Array:
-        return jnp.concatenate([jnp.reshape(plant.discrete_delays(c, t), (-1,)),
-                                jnp.reshape(plant.distributed_delays(c, t), (-1,))])
-
-    def one(c: Any) -> tuple[Array, Array]:
-        n_ch = delays(c, jnp.zeros(())).shape[0]
-
-        def body(carry: tuple[Array, Array], i: Array) -> tuple[tuple[Array, Array], None]:
-            t = jnp.minimum(i * blk + jnp.arange(blk), steps).astype(jnp.result_type(float)) * dt
-            d = jax.vmap(lambda tt: delays(c, tt))(t)
-            return (jnp.minimum(carry[0], d.min(0)), jnp.maximum(carry[1], d.max(0))), None
-
-        init = (jnp.full((n_ch,), jnp.inf), jnp.full((n_ch,), -jnp.inf))
-        return jax.lax.scan(body, init, jnp.arange(n_blk))[0]
-
-    return jax.vmap(one)(coeffs)
-
-
 def _first_violation(batch: Scenario) -> tuple[int, str] | None:
     """The first row of a stacked batch (one leading axis) that breaks a range constraint of
     scenario.validate, and why; None if every row is valid.  Vectorised (NumPy, plus one cached
@@ -546,7 +522,7 @@ def _first_violation(batch: Scenario) -> tuple[int, str] | None:
             return first(c0 >= cmin), "init.c0 (ĉ(0)) must be >= gains.c_min when the projection is on"
     if plant.n_disc + plant.n_dist == 0:
         return None
-    lo, hi = (np.asarray(x) for x in _delay_range(batch.params.coeffs, plant, cfg.steps, float(cfg.dt)))
+    lo, hi = (np.asarray(x) for x in delay_range(batch.params.coeffs, plant, cfg.steps, float(cfg.dt), 1))
     names = [f"discrete delay {j}" for j in range(plant.n_disc)] + [
         f"distributed delay {k}" for k in range(plant.n_dist)]
     for j, name in enumerate(names):

@@ -109,6 +109,23 @@ class Plant:
         return s
 
 
+def broadcast_rows(x: Array, n: int, batch: tuple[int, ...] = ()) -> Array:
+    """Broadcast a callable's output, (n,) or (n, *batch), to (n, *batch)."""
+    x = jnp.asarray(x)
+    x = jnp.reshape(x, (n,) + x.shape[1:] if x.ndim else (n,))
+    return jnp.broadcast_to(x.reshape(x.shape + (1,) * (1 + len(batch) - x.ndim)), (n,) + batch)
+
+
+def delays(plant: Plant, coeffs: Coeffs, t: Array, batch: tuple[int, ...] = ()) -> Array:
+    """Every delay at time t (s): the discrete ones, then the distributed ones; (n_disc + n_dist, *batch)."""
+    parts = []
+    if plant.n_disc:
+        parts.append(broadcast_rows(plant.discrete_delays(coeffs, t), plant.n_disc, batch))
+    if plant.n_dist:
+        parts.append(broadcast_rows(plant.distributed_delays(coeffs, t), plant.n_dist, batch))
+    return jnp.concatenate(parts) if parts else jnp.zeros((0,) + batch, jnp.result_type(float))
+
+
 def rhs(plant: Plant, params: PlantParams, x: Array, phi: Array, xd: Array, integrals: Array) -> Array:
     """dx/dt of the plant, eq. (1) generalised (see module docstring).  Returns (n, *batch)."""
     chain = jnp.concatenate([x[1:], jnp.asarray(phi)[None]])

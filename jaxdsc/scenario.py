@@ -14,6 +14,7 @@ Validation happens here, in Python, before anything is traced: every problem rai
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -21,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import delay
+from . import delay, plants
 from ._pytree import pytree_dataclass, static_field
 from .controller import Gains
 from .fuzzy import FuzzyRules
@@ -227,49 +228,37 @@ def validate(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
     check_delays(sc, batch)
 
 
-def _delay_extremes(sc: Scenario, batch: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """(min, max) over the step grid t_k = k h (k = 0..steps) of every delay, per channel."""
-    plant, cfg = sc.plant, sc.config
+@functools.partial(jax.jit, static_argnames=("plant", "steps", "dt", "n_batch"))
+def delay_range(coeffs: Any, plant: Plant, steps: int, dt: float, n_batch: int = 0) -> tuple[Array, Array]:
+    """(min, max) of every delay channel over the step grid t_k = k h, k = 0..steps.
+
+    ``coeffs`` may carry ``n_batch`` leading batch axes; returns two (*batch, n_ch) arrays.
+    Jitted once per plant / horizon / batch rank (the values are traced).
+    """
+    blk = 1024
+    n_blk = steps // blk + 1
     n_ch = plant.n_disc + plant.n_dist
-    if n_ch == 0:
-        return np.zeros(0), np.zeros(0)
 
-    def delays(coeffs: Any, t: Array) -> Array:
-        return jnp.concatenate(
-            [
-                jnp.reshape(plant.discrete_delays(coeffs, t), (-1,)),
-                jnp.reshape(plant.distributed_delays(coeffs, t), (-1,)),
-            ]
-        )
-
-    chunk = 4096
-    n_chunks = cfg.steps // chunk + 1
-    dt = cfg.dt
-
-    def extremes(coeffs: Any) -> tuple[Array, Array]:
+    def one(c: Any) -> tuple[Array, Array]:
         def body(carry: tuple[Array, Array], i: Array) -> tuple[tuple[Array, Array], None]:
-            k = i * chunk + jnp.arange(chunk)
-            t = jnp.minimum(k, cfg.steps).astype(jnp.result_type(float)) * dt
-            d = jax.vmap(lambda tt: delays(coeffs, tt))(t)
+            t = jnp.minimum(i * blk + jnp.arange(blk), steps).astype(jnp.result_type(float)) * dt
+            d = jax.vmap(lambda tt: plants.delays(plant, c, tt))(t)
             return (jnp.minimum(carry[0], d.min(0)), jnp.maximum(carry[1], d.max(0))), None
 
         init = (jnp.full((n_ch,), jnp.inf), jnp.full((n_ch,), -jnp.inf))
-        (lo, hi), _ = jax.lax.scan(body, init, jnp.arange(n_chunks))
-        return lo, hi
+        return jax.lax.scan(body, init, jnp.arange(n_blk))[0]
 
-    fn = extremes
-    for _ in batch:
-        fn = jax.vmap(fn)
-    lo, hi = jax.jit(fn)(sc.params.coeffs)
-    return _np(lo), _np(hi)
+    for _ in range(n_batch):
+        one = jax.vmap(one)
+    return one(coeffs)
 
 
 def check_delays(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
     """Every delay must lie in [0, plant.max_delay] on the whole step grid of the horizon."""
     plant = sc.plant
-    lo, hi = _delay_extremes(sc, batch)
-    if lo.size == 0:
+    if plant.n_disc + plant.n_dist == 0:
         return
+    lo, hi = (_np(x) for x in delay_range(sc.params.coeffs, plant, sc.config.steps, float(sc.config.dt), len(batch)))
     names = [f"discrete delay {j}" for j in range(plant.n_disc)] + [
         f"distributed delay {k}" for k in range(plant.n_dist)
     ]

@@ -126,11 +126,7 @@ def _batch(sc: Scenario) -> tuple[int, ...]:
     return tuple(sc.x0.shape[1:])
 
 
-def _lead(x: Array, n: int, batch: tuple[int, ...]) -> Array:
-    """Broadcast a user-callable output (n,) or (n, *batch) to (n, *batch)."""
-    x = jnp.asarray(x)
-    x = jnp.reshape(x, (n,) + x.shape[1:] if x.ndim else (n,))
-    return jnp.broadcast_to(x.reshape(x.shape + (1,) * (1 + len(batch) - x.ndim)), (n,) + batch)
+_lead = plants.broadcast_rows
 
 
 def _signals(sc: Scenario, x: Array, F: Array) -> Array:
@@ -140,14 +136,7 @@ def _signals(sc: Scenario, x: Array, F: Array) -> Array:
 
 def _delays(sc: Scenario, t: Array) -> Array:
     """All delays at time t (s): discrete then distributed, (S, *batch)."""
-    c = sc.params.coeffs
-    b = _batch(sc)
-    parts = []
-    if sc.plant.n_disc:
-        parts.append(_lead(sc.plant.discrete_delays(c, t), sc.plant.n_disc, b))
-    if sc.plant.n_dist:
-        parts.append(_lead(sc.plant.distributed_delays(c, t), sc.plant.n_dist, b))
-    return jnp.concatenate(parts) if parts else jnp.zeros((0,) + b, sc.x0.dtype)
+    return plants.delays(sc.plant, sc.params.coeffs, t, _batch(sc))
 
 
 def _ctrl_init(sc: Scenario, y: Array, t: Array) -> ControllerState:

@@ -47,6 +47,14 @@ def softmax0(x: Array) -> Array:
     return e / sum0(e)[None]
 
 
+def rows(x: Array, idx: tuple[int, ...]) -> Array:
+    """``x[list(idx)]`` for a static index tuple, as static slices (its transpose is a pad and
+    an add, not a scatter): (len(idx), *x.shape[1:])."""
+    if not idx:
+        return jnp.zeros((0,) + x.shape[1:], x.dtype)
+    return jnp.stack([x[i] for i in idx])
+
+
 def flatten_lead(x: Array, nb: int) -> Array:
     """Reshape so that all non-batch (leading) axes form one axis: (*lead, *batch) -> (L, *batch)."""
     batch = x.shape[x.ndim - nb :] if nb else ()

@@ -56,6 +56,111 @@ def write(buf: Array, k: Array, sample: Array) -> Array:
     return jax.lax.dynamic_update_slice_in_dim(buf, sample[:, None], k % buf.shape[1], axis=1)
 
 
+def locate(k: Array, lag: Array, frac: float | Array, length: int) -> tuple[Array, Array, Array, Array]:
+    """Where a read at time ``t_k + frac h - lag h`` falls (see :func:`read`).
+
+    Returns ``(inside, w_in, j, w)``, each shaped like ``lag``: ``inside`` is True when the
+    delayed time lies in the current step (then the value is ``node (1 - w_in) + stage w_in``);
+    otherwise it lies between nodes ``k + j`` and ``k + j + 1`` (``j <= 0``, int32) with weight
+    ``w`` in [0, 1) on the later node.  Differentiable in ``lag`` through ``w_in`` and ``w``.
+    """
+    q = frac - lag  # position relative to node k, in steps
+    inside = q >= 0.0
+    # inside the current step: interpolate node k -> stage value (frac > 0 whenever q >= 0 > -lag)
+    w_in = jnp.where(frac > 0, jnp.clip(q, 0.0, None) / jnp.maximum(frac, 1e-12), 0.0)
+    qn = jnp.clip(q, -(length - 2), 0.0)
+    j = jnp.floor(qn)
+    w = qn - jax.lax.stop_gradient(j)
+    return inside, w_in, j.astype(jnp.int32), w
+
+
+def _slots(k: Array, j: Array, length: int) -> Array:
+    """Columns of nodes k + j and k + j + 1 for offsets j (P, S, *batch): (S, 2P, *batch) int32."""
+    i0 = (k + j) % length
+    i1 = (k + j + 1) % length
+    return jnp.moveaxis(jnp.concatenate([i0, i1], axis=0), 0, 1)
+
+
+def _gather(buf: Array, idx: Array) -> tuple[Array, Array]:
+    """Buffer values at the slots ``idx`` (S, 2P, *batch) -> (b0, b1), each (P, S, *batch)."""
+    vals = jnp.moveaxis(jnp.take_along_axis(buf, idx, axis=1), 1, 0)
+    p = vals.shape[0] // 2
+    return vals[:p], vals[p:]
+
+
+def _write_gather(buf: Array, k: Array, sample: Array, j: Array, w: Array) -> tuple[Array, Array]:
+    buf = write(buf, k, sample)
+    b0, b1 = _gather(buf, _slots(k, j, buf.shape[1]))
+    return buf, b0 * (1.0 - w) + b1 * w
+
+
+@jax.custom_vjp
+def write_gather(buf: Array, k: Array, sample: Array, j: Array, w: Array) -> tuple[Array, Array]:
+    """Write node ``k``'s sample, then read P past values by linear interpolation.
+
+    buf (S, L, *batch); sample (S, *batch); j, w (P, S, *batch) from :func:`locate`.
+    Returns ``(buf', vals)`` with vals (P, S, *batch) = buf'[k + j] (1 - w) + buf'[k + j + 1] w.
+    Values equal :func:`write` followed by interpolated reads; cotangents flow to ``buf``,
+    ``sample`` and ``w``.
+
+    Custom VJP (PERF_NOTES 8) for reverse mode through ``lax.scan``: the default transpose of
+    the in-place write plus gathers makes XLA copy the buffer-sized cotangent every backward
+    step (a read of the written column and an update of the same buffer in one step cannot be
+    ordered).  Here each backward step only *writes* the cotangent buffer, then *reads* one
+    column at the very end:
+
+    1. zero column ``k + 1`` — the column the backward step of node k + 1 extracted as its
+       sample's cotangent and left in place (deferred zeroing);
+    2. scatter-add this step's read cotangents in place;
+    3. extract column ``k`` as the sample's cotangent, leaving it in place.
+
+    Column ``k + 1`` holds node k + 1 - L, which no read of step k can reach (it is the margin
+    column of :func:`buffer_length`), so every cotangent that reaches a *sample* is exact.  The
+    cotangent returned for the buffer is exact except in column ``k``, which the preceding step
+    zeroes before use; the one column left over at node 0 is column 0 of the initial buffer,
+    which step 0 overwrites: :func:`detach_first` makes its cotangent exactly zero.  Residuals
+    are O(P S) per step.  This op has no JVP rule (use :func:`_write_gather` in forward mode).
+    """
+    return _write_gather(buf, k, sample, j, w)
+
+
+def _write_gather_fwd(buf, k, sample, j, w):  # type: ignore[no-untyped-def]
+    buf = write(buf, k, sample)
+    idx = _slots(k, j, buf.shape[1])
+    b0, b1 = _gather(buf, idx)
+    return (buf, b0 * (1.0 - w) + b1 * w), (k, idx, w, b1 - b0)
+
+
+def _write_gather_bwd(res, cts):  # type: ignore[no-untyped-def]
+    k, idx, w, db = res
+    ct_buf, ct_vals = cts
+    length = ct_buf.shape[1]
+    slot = k % length
+    ct_buf = jax.lax.dynamic_update_slice_in_dim(  # 1. deferred zeroing of column k + 1
+        ct_buf, jnp.zeros_like(ct_buf[:, :1]), (k + 1) % length, axis=1
+    )
+    contrib = jnp.moveaxis(jnp.concatenate([ct_vals * (1.0 - w), ct_vals * w], axis=0), 0, 1)  # (S, 2P, *b)
+    grids = jnp.meshgrid(*[jnp.arange(d) for d in idx.shape], indexing="ij")
+    grids[1] = idx
+    ct_buf = ct_buf.at[tuple(grids)].add(contrib)  # 2. in-place scatter-add of the reads
+    ct_sample = jax.lax.dynamic_index_in_dim(ct_buf, slot, axis=1, keepdims=False)  # 3. read last
+    return ct_buf, None, ct_sample, None, ct_vals * db
+
+
+write_gather.defvjp(_write_gather_fwd, _write_gather_bwd)
+
+
+def detach_first(buf: Array) -> Array:
+    """Stop the gradient through column 0 of an initial buffer (node 0, overwritten by step 0's
+    write; see :func:`write_gather`).  Values unchanged."""
+    return buf.at[:, 0].set(jax.lax.stop_gradient(buf[:, 0]))
+
+
+def combine(inside: Array, w_in: Array, past: Array, node: Array, stage: Array) -> Array:
+    """Delayed value from :func:`locate`'s flags and the past value from :func:`write_gather`."""
+    return jnp.where(inside, node * (1.0 - w_in) + stage * w_in, past)  # exact at both ends
+
+
 def read(
     buf: Array, k: Array, lag: Array, frac: float | Array, node: Array, stage: Array
 ) -> Array:
@@ -67,22 +172,8 @@ def read(
     frac:  RK stage fraction c in [0, 1] (stage time t_k + c h).
     node:  (S,) signal values at node k.
     stage: (S,) signal values at the current stage.
-    Returns (S,).
+    Returns (S,).  (The simulator reads all stages at once through :func:`write_gather`.)
     """
-    length = buf.shape[1]
-    q = frac - lag  # position relative to node k, in steps
-    inside = q >= 0.0
-    # inside the current step: interpolate node k -> stage value (frac > 0 whenever q >= 0 > -lag)
-    w_in = jnp.where(frac > 0, jnp.clip(q, 0.0, None) / jnp.maximum(frac, 1e-12), 0.0)
-    val_in = node * (1.0 - w_in) + stage * w_in  # exact at both ends (d = 0 returns the stage value)
-    # in the past: between nodes k + j and k + j + 1
-    qn = jnp.clip(q, -(length - 2), 0.0)
-    j = jnp.floor(qn)
-    w = qn - j
-    j = j.astype(jnp.int32)
-    i0 = (k + j) % length
-    i1 = (k + j + 1) % length
-    b0 = jnp.take_along_axis(buf, i0[:, None], axis=1)[:, 0]
-    b1 = jnp.take_along_axis(buf, i1[:, None], axis=1)[:, 0]
-    val_out = b0 * (1.0 - w) + b1 * w
-    return jnp.where(inside, val_in, val_out)
+    inside, w_in, j, w = locate(k, lag, frac, buf.shape[1])
+    b0, b1 = _gather(buf, _slots(k, j[None], buf.shape[1]))
+    return combine(inside, w_in, b0[0] * (1.0 - w) + b1[0] * w, node, stage)

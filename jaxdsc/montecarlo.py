@@ -197,8 +197,8 @@ def _path_id(path: str) -> int:
     return zlib.crc32(path.encode()) & 0x7FFFFFFF
 
 
-_ALLOWED_ROOTS = ("params", "reference", "x0", "history", "init")
-_CONSTRAINED_ROOTS = ("params", "init")  # leaves with range constraints in scenario.validate
+_ALLOWED_ROOTS = ("params", "reference", "x0", "history", "init", "noise")
+_CONSTRAINED_ROOTS = ("params", "init", "noise")  # leaves with range constraints in scenario.validate
 MAX_CORNER_PATHS = 12
 
 
@@ -273,6 +273,9 @@ class Uncertainty:
             if path.split(".")[0] not in _ALLOWED_ROOTS:
                 raise ValueError(f"uncertainty path {path!r} must start with one of {_ALLOWED_ROOTS} "
                                  "(gains are the design under test and are not varied)")
+            if path.split(".")[0] == "noise" and (sc.noise is None or path != "noise.std"):
+                raise ValueError(f"uncertainty path {path!r}: only 'noise.std' can vary, and only on a scenario "
+                                 "with measurement noise (Scenario.with_noise(std, seed))")
             leaf = _get(sc, path)
             if isinstance(leaf, Mapping) or dataclasses.is_dataclass(leaf):
                 raise ValueError(f"uncertainty path {path!r} names a group ({type(leaf).__name__}), not an array "
@@ -344,6 +347,8 @@ def _sample_jit(sc: Scenario, base: Array, indices: Array, unc: Uncertainty) -> 
             v = dist.apply(nominal, dist.draw(key, nominal.shape, dtype))
             vals[path] = v
             s = _set(s, path, v)
+        if s.noise is not None:  # an independent noise stream per sample, fixed by (noise seed, i)
+            s = s.replace(noise=s.noise.replace(key=jax.random.fold_in(sc.noise.key, i)))
         return s, vals
 
     return jax.vmap(one)(indices)

@@ -44,6 +44,9 @@ class SimConfig:
                  or a value is not finite, or ĉ <= 0.
     transient:   start (s) of the "after the transient" window of the metrics and the cost;
                  None means t_final / 2 (25 s on the paper's 50 s horizon).
+    noise_dt:    sample period (s) of the measurement noise (a multiple of ``dt``): each noise
+                 sample is held for ``noise_dt`` (a sampled sensor); used only when the
+                 scenario has ``noise`` (default 1 ms).
     """
 
     dt: float = 2.5e-4
@@ -52,6 +55,11 @@ class SimConfig:
     projection: bool = True
     divergence_bound: float = 1e6
     transient: float | None = None
+    noise_dt: float = 1e-3
+
+    @property
+    def noise_stride(self) -> int:
+        return max(1, int(round(self.noise_dt / self.dt)))
 
     @property
     def steps(self) -> int:
@@ -88,10 +96,28 @@ class ControllerInit:
 
 
 @pytree_dataclass
+class MeasurementNoise:
+    """Additive Gaussian noise on the measured output: the controller and the observer see
+    y_m(t) = y(t) + std n_j, with n_j ~ N(0, 1) i.i.d., held for ``config.noise_dt`` seconds
+    (sample j covers t in [j noise_dt, (j+1) noise_dt)).  The plant and the metrics use the
+    true y.  std () in the units of y; key (2,) uint32 raw PRNG key (``jax.random.PRNGKey``),
+    one per closed loop, so a batch carries independent streams."""
+
+    std: Array
+    key: Array
+
+    @staticmethod
+    def create(std: float | Array, seed: int | Array) -> MeasurementNoise:
+        return MeasurementNoise(std=jnp.asarray(std, jnp.result_type(float)),
+                                key=jax.random.PRNGKey(seed))
+
+
+@pytree_dataclass
 class Scenario:
     """One closed loop: ``plant`` (static), ``params``, ``reference``, ``gains``, initial plant
     state ``x0`` (n,), constant pre-history ``history`` (n,) for t < 0, controller ``init``,
-    static fuzzy ``rules`` and static ``config``.  Immutable; use ``.replace``.
+    static fuzzy ``rules``, optional measurement ``noise`` (None: noise-free, nothing traced)
+    and static ``config``.  Immutable; use ``.replace``.
     """
 
     params: PlantParams
@@ -102,11 +128,18 @@ class Scenario:
     init: ControllerInit
     plant: Plant = static_field()
     rules: FuzzyRules = static_field()
+    noise: MeasurementNoise | None = None
     config: SimConfig = static_field(default_factory=SimConfig)
 
     @property
     def n(self) -> int:
         return self.plant.n
+
+    def with_noise(self, std: float, seed: int = 0, noise_dt: float | None = None) -> Scenario:
+        """A copy with measurement noise of standard deviation ``std`` on y (seeded; see
+        :class:`MeasurementNoise`); ``noise_dt`` changes its sample-and-hold period (s)."""
+        sc = self.replace(noise=MeasurementNoise.create(std, seed))
+        return sc if noise_dt is None else sc.with_config(noise_dt=float(noise_dt))
 
     def with_config(self, **changes: Any) -> Scenario:
         """A copy with fields of :class:`SimConfig` changed (e.g. ``dt=2e-4, t_final=10``)."""
@@ -159,6 +192,11 @@ def validate_config(cfg: SimConfig) -> None:
         raise ValueError(
             f"t_final ({cfg.t_final}) must be a positive integer multiple of record_dt ({cfg.record_dt})"
         )
+    nd = cfg.noise_dt
+    if not (isinstance(nd, (int, float)) and math.isfinite(nd) and nd > 0):
+        raise ValueError(f"noise_dt must be a finite number > 0 (got {nd!r})")
+    if abs(cfg.noise_stride * cfg.dt - nd) > 1e-9 * max(1.0, nd):
+        raise ValueError(f"noise_dt ({nd}) must be an integer multiple of dt ({cfg.dt})")
     tr = cfg.transient_time
     if not (math.isfinite(tr) and 0 <= tr < cfg.t_final):
         raise ValueError(f"transient must be in [0, t_final) = [0, {cfg.t_final}) s (got {cfg.transient})")
@@ -225,6 +263,14 @@ def validate(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
         _check_finite(f"reference.{name}", getattr(ref, name))
     _check_shape("reference.offset", ref.offset, (), batch)
     _check_finite("reference.offset", ref.offset)
+    if sc.noise is not None:
+        _check_shape("noise.std", sc.noise.std, (), batch)
+        _check_finite("noise.std", sc.noise.std)
+        if not np.all(_np(sc.noise.std) >= 0):
+            raise ValueError("noise.std must be >= 0; allowed range [0, inf)")
+        _check_shape("noise.key", sc.noise.key, (2,), batch)
+        if _np(sc.noise.key).dtype != np.uint32:
+            raise ValueError("noise.key must be a uint32 PRNG key (jax.random.PRNGKey(seed))")
     check_delays(sc, batch)
 
 
@@ -285,9 +331,15 @@ def history_length(sc: Scenario) -> int:
 
 
 def as_float(tree: Any) -> Any:
-    """Cast every leaf to the default float dtype (float32, or float64 under jax_enable_x64)."""
+    """Cast every leaf to the default float dtype (float32, or float64 under jax_enable_x64);
+    uint32 leaves (PRNG keys) are kept."""
     dtype = jnp.result_type(float)
-    return jax.tree.map(lambda x: jnp.asarray(x, dtype), tree)
+
+    def cast(x: Any) -> Any:
+        x = jnp.asarray(x)
+        return x if x.dtype == jnp.uint32 else x.astype(dtype)  # PRNG keys stay keys
+
+    return jax.tree.map(cast, tree)
 
 
 def stack(scenarios: list[Scenario]) -> Scenario:

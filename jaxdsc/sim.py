@@ -131,7 +131,7 @@ _lead = plants.broadcast_rows
 
 def _signals(sc: Scenario, x: Array, F: Array) -> Array:
     """Values of the buffered signals: delayed states, then cumulative integrals.  (S, *batch)"""
-    return jnp.concatenate([x[jnp.asarray(sc.plant.delayed_states, dtype=jnp.int32)], F])
+    return jnp.concatenate([_ops.rows(x, tuple(sc.plant.delayed_states)), F])
 
 
 def _delays(sc: Scenario, t: Array) -> Array:
@@ -157,10 +157,25 @@ def _ctrl_init(sc: Scenario, y: Array, t: Array) -> ControllerState:
     return cs.replace(alpha=aux.alpha)
 
 
-def _control_at(sc: Scenario, dyn: Dyn, t: Array) -> tuple[Array, controller.Aux]:
+def _control_at(sc: Scenario, dyn: Dyn, t: Array, noise: Array | None) -> tuple[Array, controller.Aux]:
+    """Control law at time t; the controller sees the measured output y + noise."""
+    y = dyn.x[0] if noise is None else dyn.x[0] + noise
     return controller.control(
-        sc.gains, sc.rules, dyn.ctrl, dyn.x[0], sc.reference.value(t), sc.reference.derivative(t)
+        sc.gains, sc.rules, dyn.ctrl, y, sc.reference.value(t), sc.reference.derivative(t)
     )
+
+
+def measurement_noise(sc: Scenario, k: Array) -> Array | None:
+    """Noise on y during step k (held over ``config.noise_dt``, see
+    :class:`~jaxdsc.scenario.MeasurementNoise`), shape = batch shape; None without noise."""
+    nz = sc.noise
+    if nz is None:
+        return None
+    b = _batch(sc)
+    j = k // sc.config.noise_stride
+    keys = jnp.moveaxis(nz.key, 0, -1).reshape(-1, 2)  # key (2, *batch) -> (prod(batch), 2)
+    draw = jax.vmap(lambda kk: jax.random.normal(jax.random.fold_in(kk, j), (), nz.std.dtype))(keys)
+    return nz.std * draw.reshape(b)
 
 
 def _zero_integrals(dtype: Any, batch: tuple[int, ...]) -> Integrals:
@@ -177,8 +192,10 @@ def init_state(sc: Scenario) -> SimState:
     b = _batch(sc)
     t0 = jnp.zeros((), dtype)
     n_dist = sc.plant.n_dist
-    dyn = Dyn(x=sc.x0, F=jnp.zeros((n_dist,) + b, dtype), ctrl=_ctrl_init(sc, sc.x0[0], t0))
-    v0, _ = _control_at(sc, dyn, t0)
+    n0 = measurement_noise(sc, jnp.zeros((), jnp.int32))
+    y0 = sc.x0[0] if n0 is None else sc.x0[0] + n0
+    dyn = Dyn(x=sc.x0, F=jnp.zeros((n_dist,) + b, dtype), ctrl=_ctrl_init(sc, y0, t0))
+    v0, _ = _control_at(sc, dyn, t0, n0)
     hp = sc.params.hysteresis
     u0 = sc.init.phi0 - hp.c * v0  # φ(v(0)) = φ_0 (A11)
     # history: delayed states constant = history; F(s) = s m(x_hist) for s < 0
@@ -186,7 +203,7 @@ def init_state(sc: Scenario) -> SimState:
     slopes = jnp.concatenate(
         [jnp.zeros((sc.plant.n_disc,) + b, dtype), _lead(sc.plant.m(sc.params.coeffs, sc.history), n_dist, b)]
     )
-    buf = delay.init_buffer(hist, history_length(sc), sc.config.dt, slopes)
+    buf = delay.detach_first(delay.init_buffer(hist, history_length(sc), sc.config.dt, slopes))
     return SimState(
         k=jnp.zeros((), jnp.int32),
         dyn=dyn,
@@ -200,26 +217,48 @@ def init_state(sc: Scenario) -> SimState:
 
 
 def _derivative(
-    sc: Scenario, a: Array, t: Array, frac: float, k: Array, buf: Array, node_sig: Array,
-    dyn: Dyn, u_ref: Array, v_ref: Array,
+    sc: Scenario, a: Array, noise: Array | None, t: Array, loc: tuple[Array, Array, Array],
+    node_sig: Array, dyn: Dyn, u_ref: Array, v_ref: Array,
 ) -> tuple[Dyn, tuple[Array, controller.Aux, Array]]:
-    """d(dyn)/dt at one RK stage; also returns (v, aux, u_stage)."""
-    plant, p, cfg = sc.plant, sc.params, sc.config
+    """d(dyn)/dt at one RK stage; also returns (v, aux, u_stage).  ``loc`` = (inside, w_in, past)
+    of the stage's delayed reads (:func:`_read_stages`); ``noise``: this step's noise on y."""
+    plant, p = sc.plant, sc.params
     x, F = dyn.x, dyn.F
-    lag = _delays(sc, t) / cfg.dt
-    sig = delay.read(buf, k, lag, frac, node_sig, _signals(sc, x, F))
+    sig = delay.combine(*loc, node_sig, _signals(sc, x, F))
     xd = sig[: plant.n_disc]
     integrals = F - sig[plant.n_disc :]  # ∫_{t-d}^{t} m = F(t) - F(t-d)
-    y = x[0]
-    v, aux = _control_at(sc, dyn, t)
+    y = x[0] if noise is None else x[0] + noise  # measured output
+    v, aux = _control_at(sc, dyn, t, noise)
     u = hysteresis.segment(u_ref, v_ref, v, p.hysteresis)  # exact backlash update, S-2
     phi = hysteresis.output(u, v, p.hysteresis)
     d = Dyn(
         x=_lead(plants.rhs(plant, p, x, phi, xd, integrals), plant.n, _batch(sc)),  # eq. (1) / (74)
         F=_lead(plant.m(p.coeffs, x), plant.n_dist, _batch(sc)),
-        ctrl=controller.derivatives(sc.gains, dyn.ctrl, aux, y, v, sc.init.c0, a, cfg.projection),
+        ctrl=controller.derivatives(sc.gains, dyn.ctrl, aux, y, v, sc.init.c0, a, sc.config.projection),
     )
     return d, (v, aux, u)
+
+
+_STAGE_FRACS = (0.0, 0.5, 1.0)  # distinct RK4 stage times t_k + c h (stages 2 and 3 coincide)
+
+
+def _read_stages(
+    sc: Scenario, buf: Array, k: Array, t: Array, node_sig: Array, buffer_vjp: bool
+) -> tuple[Array, list[tuple[Array, Array, Array]]]:
+    """Write node k, then read the delayed signals at the three distinct stage times at once.
+
+    Returns the updated buffer and, per stage time, (inside, w_in, past) for :func:`delay.combine`.
+    ``buffer_vjp`` selects the custom-VJP buffer op (reverse mode; PERF_NOTES 8) — it has no JVP
+    rule, so forward-mode differentiation uses the plain one.
+    """
+    h = sc.config.dt
+    length = buf.shape[1]
+    locs = [delay.locate(k, _delays(sc, t + c * h) / h, c, length) for c in _STAGE_FRACS]
+    j = jnp.stack([lc[2] for lc in locs])
+    w = jnp.stack([lc[3] for lc in locs])
+    op = delay.write_gather if buffer_vjp else delay._write_gather
+    buf, past = op(buf, k, node_sig, j, w)  # write first, then read (PERF_NOTES 1)
+    return buf, [(lc[0], lc[1], past[i]) for i, lc in enumerate(locs)]
 
 
 def _axpy(a: Any, x: Dyn, y: Dyn) -> Dyn:
@@ -241,10 +280,13 @@ def _max_abs(tree: Any, nb: int) -> Array:
     return _ops.max0(jnp.abs(_stack_lead(tree, nb)))
 
 
-def step(sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState) -> SimState:
+def step(
+    sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState, buffer_vjp: bool = False
+) -> SimState:
     """One RK4 step of the closed loop (pure).  ``a`` = 16 ς ε ||P||²; ``safe`` is a finite
     state substituted once diverged (so no inf/NaN is ever computed on a frozen trajectory);
-    ``v_limit`` is M of the effort-penalty integral."""
+    ``v_limit`` is M of the effort-penalty integral; ``buffer_vjp`` uses the ring buffer's custom
+    VJP (fast reverse mode, no forward mode)."""
     cfg = sc.config
     h = cfg.dt
     dtype = s.dyn.x.dtype
@@ -252,19 +294,38 @@ def step(sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState) -> SimS
     t = k.astype(dtype) * h
     dyn0 = jax.tree.map(lambda a_, b_: jnp.where(s.diverged, a_, b_), safe, s.dyn)
     node_sig = _signals(sc, dyn0.x, dyn0.F)
-    buf = delay.write(s.buf, k, node_sig)  # write first, then read (PERF_NOTES 1)
-    deriv = functools.partial(_derivative, sc, a)
-    k1, (v_k, aux_k, u_k) = deriv(t, 0.0, k, buf, node_sig, dyn0, s.u, s.v_prev)
-    k2, _ = deriv(t + 0.5 * h, 0.5, k, buf, node_sig, _axpy(0.5 * h, k1, dyn0), u_k, v_k)
-    k3, _ = deriv(t + 0.5 * h, 0.5, k, buf, node_sig, _axpy(0.5 * h, k2, dyn0), u_k, v_k)
-    k4, _ = deriv(t + h, 1.0, k, buf, node_sig, _axpy(h, k3, dyn0), u_k, v_k)
+    buf, locs = _read_stages(sc, s.buf, k, t, node_sig, buffer_vjp)
+    advance = functools.partial(_advance, sc, a, v_limit)
+    if buffer_vjp:
+        # the buffer is out of this function: checkpointing it per step keeps only its small
+        # inputs as residuals and recomputes the RK stages in the backward pass
+        advance = jax.checkpoint(advance)  # type: ignore[assignment]
+    noise = measurement_noise(sc, k)
+    return advance(t, dyn0, node_sig, locs, noise, s.replace(buf=None)).replace(buf=buf)
+
+
+def _advance(
+    sc: Scenario, a: Array, v_limit: Array, t: Array, dyn0: Dyn, node_sig: Array,
+    locs: list[tuple[Array, Array, Array]], noise: Array | None, s: SimState,
+) -> SimState:
+    """The RK4 stages, ĉ projection, cost integrals and divergence check of :func:`step`, given
+    the delayed reads (``s.buf`` is not used)."""
+    cfg = sc.config
+    h = cfg.dt
+    k = s.k
+    l0, lh, l1 = locs
+    deriv = functools.partial(_derivative, sc, a, noise)
+    k1, (v_k, _, u_k) = deriv(t, l0, node_sig, dyn0, s.u, s.v_prev)
+    k2, _ = deriv(t + 0.5 * h, lh, node_sig, _axpy(0.5 * h, k1, dyn0), u_k, v_k)
+    k3, _ = deriv(t + 0.5 * h, lh, node_sig, _axpy(0.5 * h, k2, dyn0), u_k, v_k)
+    k4, _ = deriv(t + h, l1, node_sig, _axpy(h, k3, dyn0), u_k, v_k)
     new = jax.tree.map(
         lambda y0, a1, a2, a3, a4: y0 + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4), dyn0, k1, k2, k3, k4
     )
     if cfg.projection:  # S-8: clamp ĉ <- max(ĉ, ĉ_min) after every step
         new = new.replace(ctrl=new.ctrl.replace(c_hat=jnp.maximum(new.ctrl.c_hat, sc.gains.c_min)))
     # cost integrals at node k (left-point rule)
-    z1 = aux_k.z[0]
+    z1 = dyn0.x[0] - sc.reference.value(t)  # true tracking error (the controller sees y + noise)
     late = t >= cfg.transient_time
     dv = v_k - s.v_prev
     acc = s.acc
@@ -296,7 +357,7 @@ def step(sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState) -> SimS
         dyn=jax.tree.map(keep, s.dyn, new),
         u=keep(s.u, u_k),
         v_prev=keep(s.v_prev, v_k),
-        buf=buf,
+        buf=None,
         acc=jax.tree.map(keep, acc, acc_new),
         diverged=frozen,
         t_diverged=jnp.where(now, t + h, s.t_diverged),
@@ -308,14 +369,14 @@ def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Arra
     dtype = s.dyn.x.dtype
     t = s.k.astype(dtype) * sc.config.dt
     dyn = s.dyn
-    v, aux = _control_at(sc, dyn, t)
+    v, aux = _control_at(sc, dyn, t, measurement_noise(sc, s.k))
     u = hysteresis.segment(s.u, s.v_prev, v, sc.params.hysteresis)
     cs = dyn.ctrl
     allf = {
         "t": jnp.broadcast_to(t, s.diverged.shape),
         "y": dyn.x[0],
         "yr": sc.reference.value(t),
-        "z1": aux.z[0],
+        "z1": dyn.x[0] - sc.reference.value(t),  # true tracking error
         "x": dyn.x,
         "x_hat": cs.x_hat,
         "v": v,
@@ -405,7 +466,7 @@ def _run(
     s0 = init_state(sc)
     safe = s0.dyn
     v_limit = jnp.asarray(v_limit, sc.x0.dtype)
-    body = functools.partial(step, sc, a, safe, v_limit)
+    body = functools.partial(step, sc, a, safe, v_limit, buffer_vjp=checkpoint)
 
     def inner(s: SimState, _: None) -> tuple[SimState, None]:
         return body(s), None

@@ -25,7 +25,7 @@ import optax
 from . import sim
 from ._pytree import pytree_dataclass
 from .controller import Gains
-from .scenario import Scenario, as_float
+from .scenario import Scenario, SimConfig, as_float
 
 Array = jax.Array
 
@@ -81,7 +81,30 @@ def tracking_cost(
     if gains is not None:
         sc = sc.replace(gains=gains)
     res = sim.simulate(sc, record=(), v_limit=w.v_limit, checkpoint=checkpoint)
-    cfg = sc.config
+    return _cost(res, w, sc.config)
+
+
+def batch_tracking_cost(
+    batch: Scenario,
+    gains: Gains | None = None,
+    weights: CostWeights | None = None,
+    checkpoint: bool = True,
+    levels: int = 3,
+) -> tuple[Array, dict[str, Array]]:
+    """:func:`tracking_cost` of every closed loop of a stacked batch (leading axis B) in one
+    batch-last scan (:func:`jaxdsc.sim.simulate_batch`): the same numbers as
+    ``jax.vmap(tracking_cost)``, faster, and with reverse mode through the ring buffer's custom
+    VJP.  ``gains``: stacked (B, ...) gains or None (the batch's own); ``levels``: depth of the
+    nested checkpointing (see :func:`jaxdsc.sim.simulate`).  Returns (J (B,), aux)."""
+    w = as_float(weights if weights is not None else CostWeights())
+    if gains is not None:
+        batch = batch.replace(gains=gains)
+    res = sim.simulate_batch(batch, record=(), v_limit=w.v_limit, checkpoint=checkpoint, levels=levels)
+    return _cost(res, w, batch.config)
+
+
+def _cost(res: sim.Result, w: CostWeights, cfg: SimConfig) -> tuple[Array, dict[str, Array]]:
+    """J and its aux from a Result's integrals (elementwise: one loop or a batch)."""
     terms = cost_terms(res, w, cfg.t_final, cfg.transient_time)
     j = sum(terms.values())
     bad = res.diverged | ~jnp.isfinite(j)
@@ -170,6 +193,8 @@ def batch_value_and_grad(
     space: GainSpace,
     mode: str = "reverse",
     objective: str = "mean",
+    micro_batch: int | None = None,
+    levels: int = 3,
 ) -> Callable[[dict[str, Array], Scenario, CostWeights], tuple[Array, dict[str, Array], dict[str, Array]]]:
     """A jitted ``f(u, batch, weights) -> (mean J, mean grad wrt u, per-sample aux)``.
 
@@ -179,31 +204,43 @@ def batch_value_and_grad(
     objective: 'mean' — the gradient of mean J; 'log' — the gradient of mean log J (each
     sample's gradient divided by its J), which keeps one badly-behaved plant whose J is 100×
     the others' from dictating the step.  The returned value is mean J either way.
+    micro_batch: evaluate the batch in sequential slices of this many samples (gradient
+    accumulation): peak memory is that of one slice, the result is the same.  None: all at once.
+    levels: nesting depth of the reverse-mode checkpointing (2: fewer recomputations, memory
+    ~ 2 sqrt(T) buffer-sized carries per sample; 3: ~ 3 T^(1/3)).
     """
     if mode not in ("reverse", "forward"):
         raise ValueError(f"mode must be 'reverse' or 'forward' (got {mode!r})")
     if objective not in ("mean", "log"):
         raise ValueError(f"objective must be 'mean' or 'log' (got {objective!r})")
+    if micro_batch is not None and micro_batch < 1:
+        raise ValueError(f"micro_batch must be a positive int or None (got {micro_batch!r})")
 
-    def one(u: dict[str, Array], sc: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array]]:
-        g = space.to_gains(u, sc.gains)
-        return tracking_cost(sc, g, w, checkpoint=(mode == "reverse"))
+    def per_sample(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict, dict]:
+        """(J (B,), aux, per-sample gradients (B, ...)) of one (micro-)batch."""
+        if mode == "reverse":
+            # batch-last scan; each sample gets its own copy of u, so d(sum J)/d(u_b) = dJ_b/du
+            nb = batch.x0.shape[0]
+            ub = jax.tree.map(lambda x: jnp.broadcast_to(x, (nb,) + jnp.shape(x)), u)
 
-    if mode == "reverse":
-        vg = jax.value_and_grad(one, has_aux=True)
-    else:
+            def total(ub: dict[str, Array]) -> tuple[Array, tuple[Array, dict]]:
+                g = jax.vmap(space.to_gains)(ub, batch.gains)
+                j, aux = batch_tracking_cost(batch, g, w, checkpoint=True, levels=levels)
+                return jnp.sum(j), (j, aux)
 
-        def vg(u, sc, w):  # type: ignore[no-untyped-def]
+            grad, (j, aux) = jax.grad(total, has_aux=True)(ub)
+            return j, aux, grad
+
+        def with_value(uu: dict[str, Array], sc: Scenario) -> tuple[Array, tuple[Array, dict]]:
             # one forward-mode pass gives the value, the aux and the derivative
-            def with_value(uu):  # type: ignore[no-untyped-def]
-                j, aux = one(uu, sc, w)
-                return j, (j, aux)
+            j, aux = tracking_cost(sc, space.to_gains(uu, sc.gains), w, checkpoint=False)
+            return j, (j, aux)
 
-            grad, (j, aux) = jax.jacfwd(with_value, has_aux=True)(u)
-            return (j, aux), grad
+        grad, (j, aux) = jax.vmap(jax.jacfwd(with_value, has_aux=True), in_axes=(None, 0))(u, batch)
+        return j, aux, grad
 
     def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array], dict[str, Array]]:
-        (j, aux), grad = jax.vmap(vg, in_axes=(None, 0, None))(u, batch, w)
+        j, aux, grad = _micro_batched(functools.partial(per_sample, u, w=w), batch, micro_batch)
         bad = aux["diverged"]
         grad = jax.tree.map(
             lambda gr: jnp.where(
@@ -218,15 +255,30 @@ def batch_value_and_grad(
     return jax.jit(f)
 
 
+def _micro_batched(fn: Callable[[Scenario], Any], batch: Scenario, micro_batch: int | None) -> Any:
+    """``fn(batch)`` (outputs with leading axis B) computed in sequential slices of ``micro_batch``
+    samples by ``lax.map`` (the last slice padded with copies of sample 0, then dropped)."""
+    nb = batch.x0.shape[0]
+    if micro_batch is None or micro_batch >= nb:
+        return fn(batch)
+    n_chunks = -(-nb // micro_batch)
+    pad = n_chunks * micro_batch - nb
+    chunks = jax.tree.map(
+        lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]).reshape(
+            (n_chunks, micro_batch) + x.shape[1:]),
+        batch,
+    )
+    out = jax.lax.map(fn, chunks)
+    return jax.tree.map(lambda x: x.reshape((n_chunks * micro_batch,) + x.shape[2:])[:nb], out)
+
+
 @functools.lru_cache(maxsize=32)
 def batch_cost(space: GainSpace) -> Callable[[dict[str, Array], Scenario, CostWeights], tuple[Array, dict]]:
     """Jitted ``f(u, batch, weights) -> (mean J, per-sample aux)`` (no gradient)."""
 
     def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array]]:
-        def one(sc: Scenario) -> tuple[Array, dict[str, Array]]:
-            return tracking_cost(sc, space.to_gains(u, sc.gains), w, checkpoint=False)
-
-        j, aux = jax.vmap(one)(batch)
+        g = jax.vmap(space.to_gains, in_axes=(None, 0))(u, batch.gains)
+        j, aux = batch_tracking_cost(batch, g, w, checkpoint=False)
         return jnp.mean(j), dict(aux, cost=j)
 
     return jax.jit(f)

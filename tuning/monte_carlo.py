@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxdsc._cli import nonneg_float as _nonneg_float
 from jaxdsc._cli import positive_float as _positive_float
 from jaxdsc._io import json_default as _json_default
 
@@ -103,6 +104,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--t-final", type=_positive_float, default=None, metavar="T",
                    help="horizon in seconds (default: the preset's)")
     p.add_argument("--dt", type=_positive_float, default=None, help="RK4 step in seconds (default: the preset's)")
+    p.add_argument("--noise", type=_nonneg_float, default=0.0, metavar="STD",
+                   help="measurement noise on y: standard deviation (units of y; 0 = none); each sample gets its "
+                        "own stream from --seed (vary it with an uncertainty entry 'noise.std')")
+    p.add_argument("--noise-dt", type=_positive_float, default=None, metavar="S",
+                   help="sample-and-hold period of the noise in seconds (default 1 ms; a multiple of dt)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
     p.add_argument("--resume", action="store_true",
                    help="continue from OUT/checkpoint.npz (same settings required); starts afresh if none")
@@ -380,7 +386,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     # scenario, designs, uncertainty --------------------------------------------------------
     try:
         sc = presets.get(args.preset)
+        if args.noise > 0:
+            sc = sc.with_noise(args.noise, args.seed)
         changes: dict[str, Any] = {}
+        if args.noise_dt is not None:
+            changes["noise_dt"] = args.noise_dt
         if args.dt is not None:
             changes["dt"] = args.dt
         if args.t_final is not None:
@@ -540,7 +550,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "study": {
             "preset": args.preset, "n": n, "chunk": chunk, "seed": args.seed, "dt": sc.config.dt,
             "t_final": sc.config.t_final, "transient": sc.config.transient_time, "envelope_dt": sc.config.record_dt,
-            "n_records": n_rec, "designs": labels, "gains_file": str(args.gains) if args.gains else None,
+            "n_records": n_rec, "noise_std": args.noise, "noise_dt": sc.config.noise_dt if args.noise > 0 else None,
+            "designs": labels, "gains_file": str(args.gains) if args.gains else None,
             "uncertainty": unc.to_dict(), "uncertainty_file": str(args.uncertainty) if args.uncertainty else None,
             "keep_worst": args.keep_worst, "keep_random": keep_random, "jaxdsc": jaxdsc.__version__,
             "jax": jax.__version__, "dtype": str(np.asarray(study.metrics[labels[0]]["rms_z1"]).dtype),

@@ -130,6 +130,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0,
                    help=f"seed of the training plants (held-out plants use seed + {HELDOUT_SEED_OFFSET}; "
                         "the random-search baseline uses it too)")
+    g.add_argument("--noise", type=_nonneg_float, default=0.0, metavar="STD",
+                   help="measurement noise on y: standard deviation (units of y; 0 = none).  Training and "
+                        "held-out plants get independent streams (jaxdsc.scenario.MeasurementNoise)")
+    g.add_argument("--noise-dt", type=_positive_float, default=1e-3, metavar="S",
+                   help="sample-and-hold period of the noise (s; a multiple of --dt and --eval-dt)")
     g.add_argument("--tune", type=_gain_names, default=",".join(DEFAULT_TUNED), metavar="G[,G...]",
                    help=f"comma-separated gains to tune; tunable: {','.join(DEFAULT_BOUNDS)}")
 
@@ -489,14 +494,19 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
         "schedule_iters": args.schedule_iters,
         "clip": CLIP,
         "heldout_seed_offset": HELDOUT_SEED_OFFSET,
+        # only when used, so checkpoints written before the option existed stay resumable
+        **({"noise": args.noise, "noise_dt": args.noise_dt} if args.noise > 0 else {}),
     }
 
 
-def _scenario(name: str, dt: float, t_final: float, what: str) -> Any:
+def _scenario(name: str, dt: float, t_final: float, what: str, noise: float = 0.0, noise_dt: float = 1e-3,
+              seed: int = 0) -> Any:
     from jaxdsc import presets, scenario
 
     try:
         sc = presets.get(name, dt=dt, t_final=t_final)
+        if noise > 0:
+            sc = sc.with_noise(noise, seed, noise_dt=noise_dt)
         scenario.validate_config(sc.config)
     except ValueError as e:
         raise SettingsError(f"{what}: {e}") from e
@@ -557,7 +567,7 @@ def run(args: argparse.Namespace) -> int:
 
     space = tune.GainSpace(names=tuple(settings["tune"]))
     weights = tune.CostWeights(**settings["weights"])
-    train_sc = _scenario(args.preset, args.dt, args.horizon, "training scenario")
+    train_sc = _scenario(args.preset, args.dt, args.horizon, "training scenario", args.noise, args.noise_dt, args.seed)
     base_gains = train_sc.gains
     try:
         u0 = space.to_unconstrained(base_gains)
@@ -656,7 +666,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     say(f"evaluating on the training batch and on {args.eval_batch} held-out plants "
         f"(seed {args.seed + HELDOUT_SEED_OFFSET}, horizon {args.eval_horizon:g} s, dt {args.eval_dt:g} s) ...")
-    eval_sc = _scenario(args.preset, args.eval_dt, args.eval_horizon, "evaluation scenario")
+    eval_sc = _scenario(args.preset, args.eval_dt, args.eval_horizon, "evaluation scenario", args.noise, args.noise_dt,
+                        args.seed + HELDOUT_SEED_OFFSET)
     heldout = _sample(eval_sc, args.eval_batch, args.seed + HELDOUT_SEED_OFFSET, "held-out batch")
     designs = {"paper": u0, "tuned": tuned_u}
     if baseline is not None:

@@ -603,6 +603,7 @@ def run(
     on_chunk: Callable[[int, dict[str, np.ndarray]], None] | None = None,
     return_params: bool = False,
     record_all: Sequence[str] = (),
+    multiprocess: bool = False,
 ) -> Study:
     """Evaluate ``n`` perturbed closed loops for each gain set, streamed in chunks.
 
@@ -620,6 +621,13 @@ def run(
                   replicated).  Each device computes exactly what an unsharded call on its chunk
                   computes, so the results are bit-identical to ``shard=False`` with the same
                   ``chunk`` (and a study may be resumed with or without sharding).
+    multiprocess: spread the compiled calls over the processes of a ``jax.distributed`` job
+                  (call ``jax.distributed.initialize()`` first; every process runs ``run`` with the
+                  same arguments).  Call i runs on process i mod P (on its local devices when
+                  ``shard``); after each round the outputs are exchanged
+                  (``multihost_utils.process_allgather``) and every process returns the same Study,
+                  identical to a single-process run.  A resumed ``state`` must be the same on every
+                  process (e.g. read from a shared directory).  See docs/scaling.md.
     return_params: also return the sampled value of every uncertainty path (``Study.params``).
     progress:     ``progress(chunks_done, n_chunks)`` after each compiled call (one chunk, or one
                   per device when sharded).
@@ -664,6 +672,7 @@ def run(
     if bad:
         raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(sim.RECORD_FIELDS)}")
 
+    n_proc, proc = (jax.process_count(), jax.process_index()) if multiprocess else (1, 0)
     sharding = None
     n_dev = 1
     if shard:
@@ -689,29 +698,37 @@ def run(
     st["random_ids"] = random_ids.astype(np.int64)
     base = jax.random.PRNGKey(seed)
 
-    # one compiled call runs n_dev chunks (one per device when sharded); each chunk is sampled
-    # on its own and every device computes exactly what an unsharded call on that chunk would
-    for ci in range(int(st["next_chunk"]), n_chunks, n_dev):
+    def compute(ci: int) -> dict[str, np.ndarray]:
+        """Outputs of the compiled call that runs chunks ci .. ci + n_dev - 1 (NumPy)."""
         idx = np.arange(ci * chunk, (ci + n_dev) * chunk)
-        real = idx < n
-        ids = idx[real]
         idx_c = np.minimum(idx, n - 1)
         parts = [_sample_jit(sc, base, jnp.asarray(idx_c[j * chunk:(j + 1) * chunk], jnp.int32), uncertainty)
                  for j in range(n_dev)]
         batch, vals = parts[0] if n_dev == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
         _check_chunk(batch, idx_c)
-        if return_params:
-            for path, v in vals.items():
-                v = np.asarray(v)[real]
-                k = f"params/{path}"
-                if k not in st:
-                    st[k] = np.zeros((n,) + v.shape[1:], v.dtype)
-                st[k][ids] = v
+        out = {f"params/{path}": np.asarray(v) for path, v in vals.items()} if return_params else {}
         if sharding is not None:
             batch = jax.device_put(batch, sharding)
         for lab in labels:
             m, recs = run_chunk(batch, gains_f[lab], rec)
-            m = {k: np.asarray(v)[real] for k, v in m.items()}
+            out.update({f"m/{lab}/{k}": np.asarray(v) for k, v in m.items()})
+            out.update({f"r/{lab}/{f}": np.asarray(v) for f, v in recs.items()})
+        return out
+
+    def merge(ci: int, out: Mapping[str, np.ndarray]) -> None:
+        """Fold one call's outputs into the study state (in chunk order)."""
+        idx = np.arange(ci * chunk, (ci + n_dev) * chunk)
+        real = idx < n
+        ids = idx[real]
+        if return_params:
+            for path in uncertainty.paths:
+                v = out[f"params/{path}"][real]
+                k = f"params/{path}"
+                if k not in st:
+                    st[k] = np.zeros((n,) + v.shape[1:], v.dtype)
+                st[k][ids] = v
+        for lab in labels:
+            m = {k: out[f"m/{lab}/{k}"][real] for k in METRICS}
             for k in METRICS:
                 sk = f"metrics/{lab}/{k}"
                 if sk not in st:
@@ -719,7 +736,7 @@ def run(
                 st[sk][ids] = m[k]
             if not rec:
                 continue
-            recs = {f: np.asarray(v)[real] for f, v in recs.items()}
+            recs = {f: out[f"r/{lab}/{f}"][real] for f in rec}
             if "t" not in st:
                 st["t"] = recs["t"][0].copy()
             for f in rec_all:
@@ -737,12 +754,35 @@ def run(
                     if sk not in st:
                         st[sk] = np.zeros((keep_random,) + recs[f].shape[1:], recs[f].dtype)
                     st[sk][pos[hit]] = recs[f][hit]
-        done = min(ci + n_dev, n_chunks)
+
+    def finish(done: int) -> None:
         st["next_chunk"] = np.array(done, np.int64)
         if on_chunk is not None:
             on_chunk(done, st)
         if progress is not None:
             progress(done, n_chunks)
+
+    # one compiled call runs n_dev chunks (one per device when sharded); each chunk is sampled
+    # on its own and every device computes exactly what an unsharded call on that chunk would.
+    # With several processes, consecutive calls go to processes round-robin and every process
+    # merges all of them in chunk order, so each ends with the single-process state.
+    first = int(st["next_chunk"])
+    calls = list(range(first, n_chunks, n_dev))
+    if n_proc == 1:
+        for ci in calls:
+            merge(ci, compute(ci))
+            finish(min(ci + n_dev, n_chunks))
+    else:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.assert_equal(np.array([first, n_chunks]), "montecarlo.run: processes resume different states")
+        for g in range(0, len(calls), n_proc):
+            group = calls[g:g + n_proc]
+            mine = group[min(proc, len(group) - 1)]  # the short last group: repeat a call, drop it below
+            every = multihost_utils.process_allgather(compute(mine))
+            for p, ci in enumerate(group):
+                merge(ci, {k: v[p] for k, v in every.items()})
+            finish(min(group[-1] + n_dev, n_chunks))
     return _study_from_state(st, labels, n, seed, chunk, rec_keep, rec_all, keep_worst, keep_random, return_params,
                              uncertainty)
 

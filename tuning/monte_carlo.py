@@ -126,6 +126,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--envelope-max-values", type=_int_at_least(0), default=4_000_000, metavar="V",
                    help="keep z1 of all samples when n x (record points) <= V; else only the kept samples'")
     p.add_argument("--format", choices=FORMATS, default="png", help="figure format")
+    d = p.add_argument_group("multi-process / multi-host (jax.distributed; see docs/scaling.md)")
+    d.add_argument("--distributed", action="store_true",
+                   help="join a jax.distributed job: calls jax.distributed.initialize() (with the options below, "
+                        "or auto-detected on SLURM / Open MPI / Kubernetes) and spreads the chunks over all "
+                        "processes; every process runs the same command, process 0 writes OUT (for --resume, OUT "
+                        "must be visible to every process)")
+    d.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="address of process 0's coordinator")
+    d.add_argument("--num-processes", type=_int_at_least(1), default=None, metavar="P")
+    d.add_argument("--process-id", type=_int_at_least(0), default=None, metavar="I")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     p.add_argument("--stop-after-chunks", type=_int_at_least(1), default=None, help=argparse.SUPPRESS)
     return p
@@ -373,6 +382,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     import jax
 
+    if args.distributed:  # before anything touches a JAX backend
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU collectives between processes
+        kw = {k: v for k, v in (("coordinator_address", args.coordinator), ("num_processes", args.num_processes),
+                                ("process_id", args.process_id)) if v is not None}
+        try:
+            jax.distributed.initialize(**kw)
+        except (RuntimeError, ValueError) as e:
+            return fail(f"--distributed: jax.distributed.initialize failed: {e}")
+    writer = jax.process_index() == 0  # only process 0 writes OUT
+    if not writer:
+        args.quiet = True
+
     import jaxdsc
     from jaxdsc import montecarlo as mc
     from jaxdsc import presets
@@ -436,7 +457,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             say(f"resuming from {ckpt} ({int(state['next_chunk'])} chunk(s) done)")
     elif args.resume:
         say(f"no checkpoint in {out}; starting a new study")
-    out.mkdir(parents=True, exist_ok=True)
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
 
     n_chunks = -(-n // chunk)
     done0 = int(state["next_chunk"]) if state is not None else 0
@@ -454,7 +476,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     counter = {"n": 0}
 
     def on_chunk(done: int, st: dict[str, np.ndarray]) -> None:
-        _save_npz(ckpt, st)
+        if writer:
+            _save_npz(ckpt, st)
         counter["n"] += 1
         if bar is not None:
             bar.update(done - bar.n)
@@ -467,7 +490,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         study = mc.run(sc, designs, unc, n=n, seed=args.seed, chunk=chunk, keep_worst=args.keep_worst,
                        keep_random=keep_random, record=("t", "z1", "v"), record_all=record_all, shard=args.shard,
-                       state=state, on_chunk=on_chunk, return_params=True)
+                       state=state, on_chunk=on_chunk, return_params=True, multiprocess=args.distributed)
     except _Stopped:
         if bar is not None:
             bar.close()
@@ -485,7 +508,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0
-    say(f"simulated in {wall:.1f} s (including compilation)")
+    say(f"simulated in {wall:.1f} s (including compilation)"
+        + (f" on {jax.process_count()} processes" if args.distributed else ""))
+    if not writer:
+        return 0
 
     # outputs ----------------------------------------------------------------------------------
     written: list[Path] = []
@@ -550,7 +576,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "study": {
             "preset": args.preset, "n": n, "chunk": chunk, "seed": args.seed, "dt": sc.config.dt,
             "t_final": sc.config.t_final, "transient": sc.config.transient_time, "envelope_dt": sc.config.record_dt,
-            "n_records": n_rec, "noise_std": args.noise, "noise_dt": sc.config.noise_dt if args.noise > 0 else None,
+            "n_records": n_rec, "processes": jax.process_count(), "noise_std": args.noise,
+            "noise_dt": sc.config.noise_dt if args.noise > 0 else None,
             "designs": labels, "gains_file": str(args.gains) if args.gains else None,
             "uncertainty": unc.to_dict(), "uncertainty_file": str(args.uncertainty) if args.uncertainty else None,
             "keep_worst": args.keep_worst, "keep_random": keep_random, "jaxdsc": jaxdsc.__version__,

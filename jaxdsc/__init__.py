@@ -4,7 +4,7 @@ Reference implementation of Yue, Wei, Chen & Zhang (2017), Int. J. Adv. Robotic 
 DOI 10.1177/1729881417733886, as a pure, jitted, vmappable ``lax.scan``.
 """
 
-from . import controller, delay, fuzzy, hysteresis, observer, plants, presets, reference, scenario, sim
+from . import controller, delay, fuzzy, hysteresis, observer, openloop, plants, presets, reference, scenario, sim
 from .controller import ControllerState, Gains
 from .fuzzy import FuzzyRules
 from .hysteresis import Backlash
@@ -18,7 +18,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Backlash", "ControllerInit", "ControllerState", "FuzzyRules", "Gains", "Plant", "PlantParams",
     "Result", "Scenario", "SimConfig", "SumOfSines", "controller", "delay", "fuzzy", "hysteresis",
-    "observer", "plants", "presets", "reference", "rollout", "rollout_batch", "scenario", "sim",
+    "observer", "openloop", "plants", "presets", "reference", "rollout", "rollout_batch", "scenario", "sim",
     "simulate", "stack", "step", "validate",
 ]
 

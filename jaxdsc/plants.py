@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _ops
 from ._pytree import pytree_dataclass
 from .hysteresis import Backlash
 
@@ -114,6 +115,12 @@ def broadcast_rows(x: Array, n: int, batch: tuple[int, ...] = ()) -> Array:
     x = jnp.asarray(x)
     x = jnp.reshape(x, (n,) + x.shape[1:] if x.ndim else (n,))
     return jnp.broadcast_to(x.reshape(x.shape + (1,) * (1 + len(batch) - x.ndim)), (n,) + batch)
+
+
+def buffered_signals(plant: Plant, x: Array, F: Array) -> Array:
+    """Values of the ring-buffered signals: the delayed state components ``x[delayed_states]``,
+    then the cumulative integrals F of the distributed delays.  (S, *batch)"""
+    return jnp.concatenate([_ops.rows(x, tuple(plant.delayed_states)), F])
 
 
 def delays(plant: Plant, coeffs: Coeffs, t: Array, batch: tuple[int, ...] = ()) -> Array:

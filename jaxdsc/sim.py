@@ -131,7 +131,7 @@ _lead = plants.broadcast_rows
 
 def _signals(sc: Scenario, x: Array, F: Array) -> Array:
     """Values of the buffered signals: delayed states, then cumulative integrals.  (S, *batch)"""
-    return jnp.concatenate([_ops.rows(x, tuple(sc.plant.delayed_states)), F])
+    return plants.buffered_signals(sc.plant, x, F)
 
 
 def _delays(sc: Scenario, t: Array) -> Array:

@@ -12,6 +12,9 @@ compile-only memory predictions (no run) for the configurations given there.
         --predict 1024:50,1024:50:128,1024:50:64
 
 Timings are one run after compilation (the long ones take minutes; short ones: best of 2).
+Every measurement is appended to ``benchmarks/grad_runs.jsonl``; the RESULTS.md section is rendered
+from the latest entry of each (what, B, horizon, micro-batch, levels), so a long configuration never
+has to be rerun to fix another row (``--render`` rebuilds the section from the file alone).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+RUNS = HERE / "grad_runs.jsonl"
 
 
 def _parse(cfg: str) -> tuple[int, float, int | None]:
@@ -47,8 +51,9 @@ def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: b
     w = scenario.as_float(tune.CostWeights())
     if what == "forward":
         fn = tune.batch_cost(space)
-    else:
-        fn = tune.batch_value_and_grad(space, what, micro_batch=mb, levels=levels)
+    else:  # 'reverse' or 'jacfwd'
+        mode = "forward" if what == "jacfwd" else "reverse"
+        fn = tune.batch_value_and_grad(space, mode, micro_batch=mb if mode == "reverse" else None, levels=levels)
     t0 = time.perf_counter()
     comp = fn.lower(u, batch, w).compile()
     t_compile = time.perf_counter() - t0
@@ -65,6 +70,9 @@ def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: b
         else:
             out["wall_s"] = timed(comp, u, batch, w, reps=2)
         out["peak_rss_mb"] = peak_rss_mb()
+    out["date"] = time.strftime("%Y-%m-%d")
+    with open(RUNS, "a") as f:
+        f.write(json.dumps(out) + "\n")
     return out
 
 
@@ -85,6 +93,7 @@ def main() -> None:
     ap.add_argument("--forward-mode-max-b", type=int, default=1,
                     help="also time forward-mode (jacfwd) gradients for B up to this (0: never)")
     ap.add_argument("--predict", default="", help="compile-only memory predictions, B:horizon[:micro_batch]")
+    ap.add_argument("--render", action="store_true", help="only rebuild the RESULTS.md section from grad_runs.jsonl")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child is not None:
@@ -92,27 +101,44 @@ def main() -> None:
         print(json.dumps(child(what, b, h, mb, levels, run)))
         return
 
+    if not args.render:
+        for cfg in args.configs.split(","):
+            b, h, mb = _parse(cfg)
+            spawn("forward", b, h, None, args.levels, True)
+            spawn("reverse", b, h, mb, args.levels, True)
+            if b <= args.forward_mode_max_b:
+                spawn("jacfwd", b, h, None, args.levels, True)
+        for cfg in filter(None, args.predict.split(",")):
+            b, h, mb = _parse(cfg)
+            spawn("reverse", b, h, mb, args.levels, False)
+    render()
+
+
+def _key(r: dict) -> tuple:
+    return (r["b"], r["horizon"], {"forward": 0, "reverse": 1, "jacfwd": 2}[r["what"]], r["mb"] or 0, r["levels"])
+
+
+def render() -> None:
     from _results import machine, write_section  # noqa: I001
     from jaxdsc import tune
 
+    latest: dict[tuple, dict] = {}
+    for line in RUNS.read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            latest[_key(r)] = r
+    runs = [r for r in latest.values() if "wall_s" in r]
+    preds = [r for r in latest.values() if "wall_s" not in r and r["what"] == "reverse"]
+    fwd = {(r["b"], r["horizon"]): r for r in runs if r["what"] == "forward"}
     rows = []
-    for cfg in args.configs.split(","):
-        b, h, mb = _parse(cfg)
-        fwd = spawn("forward", b, h, None, args.levels, True)
-        rows.append(f"| {b} | {h:g} | forward cost | – | {fwd['compile_s']:.1f} | {fwd['wall_s']:.3f} | 1.0 | "
-                    f"{fwd['temp_gb']:.3f} | {fwd['peak_rss_mb']:.0f} |")
-        modes = ["reverse"] + (["forward"] if b <= args.forward_mode_max_b else [])
-        for mode in modes:
-            g = spawn(mode, b, h, mb if mode == "reverse" else None, args.levels, True)
-            how = (f"levels {args.levels}" + (f", micro-batch {mb}" if mb and mode == "reverse" else "")
-                   if mode == "reverse" else "jacfwd")
-            rows.append(f"| {b} | {h:g} | {mode}-mode gradient | {how} | {g['compile_s']:.1f} | {g['wall_s']:.3f} | "
-                        f"{g['wall_s'] / fwd['wall_s']:.1f} | {g['temp_gb']:.3f} | {g['peak_rss_mb']:.0f} |")
-    preds = []
-    for cfg in filter(None, args.predict.split(",")):
-        b, h, mb = _parse(cfg)
-        p = spawn("reverse", b, h, mb, args.levels, False)
-        preds.append(f"| {b} | {h:g} | {p['steps']} | {mb or '–'} | {args.levels} | {p['temp_gb']:.2f} |")
+    for r in sorted(runs, key=_key):
+        f = fwd.get((r["b"], r["horizon"]))
+        ratio = f"{r['wall_s'] / f['wall_s']:.1f}" if f else "–"
+        how = {"forward": "–", "jacfwd": "jacfwd (10 tangents)",
+               "reverse": f"levels {r['levels']}" + (f", micro-batch {r['mb']}" if r["mb"] else "")}[r["what"]]
+        what = {"forward": "forward cost", "reverse": "reverse-mode gradient", "jacfwd": "forward-mode gradient"}[r["what"]]
+        rows.append(f"| {r['b']} | {r['horizon']:g} | {what} | {how} | {r['compile_s']:.1f} | {r['wall_s']:.2f} | {ratio} | "
+                    f"{r['temp_gb']:.3f} | {r['peak_rss_mb']:.0f} | {r.get('date', '')} |")
     body = [
         "## Gradient cost (`benchmarks/bench_grad.py`)",
         "",
@@ -121,15 +147,18 @@ def main() -> None:
         f"Cost = `tune.tracking_cost` with default weights, mean over B perturbed plants "
         f"(`montecarlo.default_uncertainty()`), default step 2.5e-4 s; gradient w.r.t. {len(tune.DEFAULT_TUNED)} "
         f"gain groups ({', '.join(tune.DEFAULT_TUNED)}; 10 scalars). Each row is a fresh process: wall time of one "
-        "call after compilation (best of 2 when short), XLA temp allocation, and the process's peak RSS.",
+        "call after compilation (best of 2 when short), XLA temp allocation, and the process's peak RSS (which "
+        "includes the compiler's own memory). Raw data: `benchmarks/grad_runs.jsonl`.",
         "",
-        "| B | horizon (s) | what | how | compile (s) | wall (s) | × forward | XLA temp (GB) | peak RSS (MB) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| B | horizon (s) | what | how | compile (s) | wall (s) | × forward | XLA temp (GB) | peak RSS (MB) | date |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]
     if preds:
         body += ["", "Predicted reverse-mode temporary memory (compile only, `memory_analysis()`):", "",
-                 "| B | horizon (s) | steps | micro-batch | levels | XLA temp (GB) |", "|---|---|---|---|---|---|", *preds]
+                 "| B | horizon (s) | steps | micro-batch | levels | XLA temp (GB) |", "|---|---|---|---|---|---|"]
+        body += [f"| {p['b']} | {p['horizon']:g} | {p['steps']} | {p['mb'] or '–'} | {p['levels']} | {p['temp_gb']:.2f} |"
+                 for p in sorted(preds, key=_key)]
     text = "\n".join(body)
     print(text)
     write_section("grad", text)

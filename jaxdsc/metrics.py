@@ -164,8 +164,9 @@ def summary(res: Result, transient: float | None = None, t_final: float | None =
     [0, T]), ``rms_z1_late`` (on [transient, T]), ``max_abs_z1_late`` (max |z_1| on [transient, T]),
     ``v_min``/``v_max``, ``phi_min``/``phi_max``, ``c_hat_min``/``c_hat_max`` (over [0, T]),
     ``n_valid`` (valid record samples), ``diverged`` (bool) and ``t_diverged`` (s, None if not
-    diverged).  ``transient`` (s) defaults to T / 2, like ``SimConfig.transient`` (25 s on 50 s).  Values are floats for a single Result and (nested) lists for a batch; a statistic
-    with no valid sample in its window, and any non-finite value, is None.
+    diverged).  ``transient`` (s) defaults to T / 2, like ``SimConfig.transient`` (25 s on 50 s).
+    Values are floats for a single Result and (nested) lists for a batch; a statistic with no
+    valid sample in its window, and any non-finite value, is None.
     """
     t = _arr(res, "t")
     T = float(np.max(t)) if t_final is None else float(t_final)

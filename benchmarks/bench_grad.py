@@ -115,7 +115,8 @@ def main() -> None:
 
 
 def _key(r: dict) -> tuple:
-    return (r["b"], r["horizon"], {"forward": 0, "reverse": 1, "jacfwd": 2}[r["what"]], r["mb"] or 0, r["levels"])
+    return (r["b"], r["horizon"], {"forward": 0, "reverse": 1, "jacfwd": 2}[r["what"]], r["mb"] or 0, r["levels"],
+            "wall_s" in r)  # a compile-only prediction does not replace a timed run
 
 
 def render() -> None:

@@ -88,7 +88,9 @@ def _gather(buf: Array, idx: Array) -> tuple[Array, Array]:
     return vals[:p], vals[p:]
 
 
-def _write_gather(buf: Array, k: Array, sample: Array, j: Array, w: Array) -> tuple[Array, Array]:
+def write_gather_ad(buf: Array, k: Array, sample: Array, j: Array, w: Array) -> tuple[Array, Array]:
+    """:func:`write_gather` differentiated by plain JAX autodiff (both modes; the reference for its
+    custom VJP, and the op of forward-mode derivatives)."""
     buf = write(buf, k, sample)
     b0, b1 = _gather(buf, _slots(k, j, buf.shape[1]))
     return buf, b0 * (1.0 - w) + b1 * w
@@ -119,9 +121,9 @@ def write_gather(buf: Array, k: Array, sample: Array, j: Array, w: Array) -> tup
     cotangent returned for the buffer is exact except in column ``k``, which the preceding step
     zeroes before use; the one column left over at node 0 is column 0 of the initial buffer,
     which step 0 overwrites: :func:`detach_first` makes its cotangent exactly zero.  Residuals
-    are O(P S) per step.  This op has no JVP rule (use :func:`_write_gather` in forward mode).
+    are O(P S) per step.  This op has no JVP rule (use :func:`write_gather_ad` in forward mode).
     """
-    return _write_gather(buf, k, sample, j, w)
+    return write_gather_ad(buf, k, sample, j, w)
 
 
 def _write_gather_fwd(buf, k, sample, j, w):  # type: ignore[no-untyped-def]

@@ -256,7 +256,7 @@ def _read_stages(
     locs = [delay.locate(k, _delays(sc, t + c * h) / h, c, length) for c in _STAGE_FRACS]
     j = jnp.stack([lc[2] for lc in locs])
     w = jnp.stack([lc[3] for lc in locs])
-    op = delay.write_gather if buffer_vjp else delay._write_gather
+    op = delay.write_gather if buffer_vjp else delay.write_gather_ad
     buf, past = op(buf, k, node_sig, j, w)  # write first, then read (PERF_NOTES 1)
     return buf, [(lc[0], lc[1], past[i]) for i, lc in enumerate(locs)]
 

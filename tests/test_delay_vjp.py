@@ -52,9 +52,9 @@ def test_custom_vjp_equals_plain_autodiff(theta):
         buf0 = jnp.asarray(rng.normal(size=(S, length, B)))
         th = jnp.asarray(theta * (1.0 + 0.1 * rng.random(B)))
         args = (x0, buf0, th)
-        ref = jax.grad(_loop(delay._write_gather, length, steps), argnums=(0, 1, 2))(*args)
+        ref = jax.grad(_loop(delay.write_gather_ad, length, steps), argnums=(0, 1, 2))(*args)
         got = jax.grad(_loop(delay.write_gather, length, steps), argnums=(0, 1, 2))(*args)
-        v_ref = _loop(delay._write_gather, length, steps)(*args)
+        v_ref = _loop(delay.write_gather_ad, length, steps)(*args)
         v_got = _loop(delay.write_gather, length, steps)(*args)
         assert float(v_ref) == float(v_got)
         for r, g in zip(ref, got, strict=True):

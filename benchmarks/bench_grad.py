@@ -4,12 +4,14 @@ For each configuration B:horizon[:micro_batch], in a fresh child process each (s
 that measurement's own): wall time of the forward batch cost (``tune.batch_cost``), of its
 reverse-mode gradient (``tune.batch_value_and_grad``: ring-buffer custom VJP, per-step
 checkpoint of the RK stages, nested time checkpointing with ``--levels``, optional
-micro-batching) and optionally of the forward-mode gradient (jacfwd); XLA's temporary
+micro-batching) and optionally of the forward-mode gradient (one batch-last pass with a tangent
+per tuned scalar; rows labelled "vmap(jacfwd)" are the earlier, batch-first implementation); XLA's temporary
 allocation (``compiled.memory_analysis()``) and the child's peak RSS.  ``--predict`` adds
 compile-only memory predictions (no run) for the configurations given there.
 
     python benchmarks/bench_grad.py --configs 1:50,256:50,1024:50:128 --forward-mode-max-b 1 \\
         --predict 1024:50,1024:50:128,1024:50:64
+    python benchmarks/bench_grad.py --configs 256:50 --what jvp --forward-mode-max-b 256
 
 Timings are one run after compilation (the long ones take minutes; short ones: best of 2).
 Every measurement is appended to ``benchmarks/grad_runs.jsonl``; the RESULTS.md section is rendered
@@ -51,8 +53,10 @@ def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: b
     w = scenario.as_float(tune.CostWeights())
     if what == "forward":
         fn = tune.batch_cost(space)
-    else:  # 'reverse' or 'jacfwd'
-        mode = "forward" if what == "jacfwd" else "reverse"
+    elif what == "jacfwd":
+        raise SystemExit("'jacfwd' rows are the superseded batch-first forward mode; time 'jvp'")
+    else:  # 'reverse' or 'jvp'
+        mode = "forward" if what == "jvp" else "reverse"
         fn = tune.batch_value_and_grad(space, mode, micro_batch=mb if mode == "reverse" else None, levels=levels)
     t0 = time.perf_counter()
     comp = fn.lower(u, batch, w).compile()
@@ -91,7 +95,9 @@ def main() -> None:
     ap.add_argument("--configs", default="1:1.0,64:1.0", help="comma-separated B:horizon[:micro_batch]")
     ap.add_argument("--levels", type=int, default=3, help="nesting depth of the time checkpointing")
     ap.add_argument("--forward-mode-max-b", type=int, default=1,
-                    help="also time forward-mode (jacfwd) gradients for B up to this (0: never)")
+                    help="also time forward-mode gradients for B up to this (0: never)")
+    ap.add_argument("--what", default="forward,reverse,jvp",
+                    help="which of forward (cost), reverse, jvp (forward-mode gradient) to time")
     ap.add_argument("--predict", default="", help="compile-only memory predictions, B:horizon[:micro_batch]")
     ap.add_argument("--render", action="store_true", help="only rebuild the RESULTS.md section from grad_runs.jsonl")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -104,10 +110,13 @@ def main() -> None:
     if not args.render:
         for cfg in args.configs.split(","):
             b, h, mb = _parse(cfg)
-            spawn("forward", b, h, None, args.levels, True)
-            spawn("reverse", b, h, mb, args.levels, True)
-            if b <= args.forward_mode_max_b:
-                spawn("jacfwd", b, h, None, args.levels, True)
+            whats = args.what.split(",")
+            if "forward" in whats:
+                spawn("forward", b, h, None, args.levels, True)
+            if "reverse" in whats:
+                spawn("reverse", b, h, mb, args.levels, True)
+            if "jvp" in whats and b <= args.forward_mode_max_b:
+                spawn("jvp", b, h, None, args.levels, True)
         for cfg in filter(None, args.predict.split(",")):
             b, h, mb = _parse(cfg)
             spawn("reverse", b, h, mb, args.levels, False)
@@ -115,7 +124,7 @@ def main() -> None:
 
 
 def _key(r: dict) -> tuple:
-    return (r["b"], r["horizon"], {"forward": 0, "reverse": 1, "jacfwd": 2}[r["what"]], r["mb"] or 0, r["levels"],
+    return (r["b"], r["horizon"], {"forward": 0, "reverse": 1, "jacfwd": 2, "jvp": 3}[r["what"]], r["mb"] or 0, r["levels"],
             "wall_s" in r)  # a compile-only prediction does not replace a timed run
 
 
@@ -135,9 +144,11 @@ def render() -> None:
     for r in sorted(runs, key=_key):
         f = fwd.get((r["b"], r["horizon"]))
         ratio = f"{r['wall_s'] / f['wall_s']:.1f}" if f else "–"
-        how = {"forward": "–", "jacfwd": "jacfwd (10 tangents)",
+        how = {"forward": "–", "jacfwd": "vmap(jacfwd), batch-first (superseded)",
+               "jvp": "batch-last, 10 tangents",
                "reverse": f"levels {r['levels']}" + (f", micro-batch {r['mb']}" if r["mb"] else "")}[r["what"]]
-        what = {"forward": "forward cost", "reverse": "reverse-mode gradient", "jacfwd": "forward-mode gradient"}[r["what"]]
+        what = {"forward": "forward cost", "reverse": "reverse-mode gradient", "jacfwd": "forward-mode gradient",
+                "jvp": "forward-mode gradient"}[r["what"]]
         rows.append(f"| {r['b']} | {r['horizon']:g} | {what} | {how} | {r['compile_s']:.1f} | {r['wall_s']:.2f} | {ratio} | "
                     f"{r['temp_gb']:.3f} | {r['peak_rss_mb']:.0f} | {r.get('date', '')} |")
     body = [

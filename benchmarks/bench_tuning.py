@@ -46,10 +46,9 @@ def main() -> None:
 
     @jax.jit
     def evaluate(batch: jaxdsc.Scenario, g: jaxdsc.Gains) -> tuple:
-        def one(s: jaxdsc.Scenario) -> tuple:
-            return tune.tracking_cost(s, g, w, checkpoint=False)
-
-        return jax.vmap(one)(batch)
+        # one batch-last scan (same numbers as vmapping tune.tracking_cost)
+        gb = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch.x0.shape[0],) + jnp.shape(x)), g)
+        return tune.batch_tracking_cost(batch, gb, w, checkpoint=False)
 
     rows, res = [], {}
     t0 = time.perf_counter()
@@ -65,12 +64,14 @@ def main() -> None:
             div.append(np.asarray(aux["diverged"]))
         js, rms, vmax, div = map(np.concatenate, (js, rms, vmax, div))
         res[name] = dict(cost=float(js.mean()), rms=float(np.mean(rms[~div])) if (~div).any() else float("nan"),
-                         frac_v=float(np.mean(vmax <= M)), div=int(div.sum()))
+                         frac_v=float(np.mean(vmax <= M)), div=int(div.sum()),
+                         v99=float(np.percentile(vmax, 99)), vmax=float(vmax.max()))
     wall = time.perf_counter() - t0
     base = res["paper"]["cost"]
     for name, r in res.items():
         rows.append(f"| {name} | {r['cost']:.4g} | {100 * (1 - r['cost'] / base):+.1f} % | {r['rms']:.5f} | "
-                    f"{100 * r['frac_v']:.1f} % | {r['div']} |")
+                    f"{r['rms'] / res['paper']['rms']:.3f} | {100 * r['frac_v']:.1f} % | {r['v99']:.4g} | "
+                    f"{r['vmax']:.4g} | {r['div']} |")
     # simulations to reach the baseline's final training cost
     log = [json.loads(line) for line in (Path(args.run) / "log.jsonl").read_text().splitlines() if line.strip()]
     trace = d.get("baseline_trace") or []
@@ -88,13 +89,16 @@ def main() -> None:
         "",
         machine(),
         "",
-        f"Tuning run: `{d['settings']}`" if len(str(d["settings"])) < 400 else "Tuning run settings: see its gains.json.",
+        "Tuning run: " + ", ".join(f"{k} {d['settings'][k]}" for k in ("batch", "horizon", "dt", "iters", "lr", "mode",
+                                                                        "objective", "seed") if k in d["settings"])
+        + f"; weights {d['settings'].get('weights')} (full settings in the run's gains.json).",
         "",
         f"Held-out: {args.n} perturbed plants (montecarlo.default_uncertainty, seed {args.seed}), "
         f"{sc.config.t_final:g} s at dt {sc.config.dt:g}; default cost weights; M = {M:g}. Evaluation wall time {wall:.0f} s.",
         "",
-        "| gains | mean cost | vs paper | mean RMS z1 | max abs v <= M | diverged |",
-        "|---|---|---|---|---|---|",
+        "| gains | mean cost | reduction vs paper | mean RMS z1 | RMS z1 / paper's | share with max abs v <= M | "
+        "p99 of max abs v | largest max abs v | diverged |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
         reach,

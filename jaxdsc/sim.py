@@ -45,6 +45,8 @@ class Integrals:
     iz1:      ∫_0^t z_1² dt              iz1_late: ∫_{transient}^t z_1² dt
     iv2:      ∫ v² dt                    idv2:     ∫ v̇² dt, v̇ as (v_k - v_{k-1})/h
     ipen:     ∫ max(|v| - M, 0)² dt     (M = ``v_limit``, Assumption 4)
+    lse_v:    log Σ_k exp(|v_k| / s) over the steps (s = ``v_soft``): s * lse_v is a smooth
+              upper bound of max |v|, above it by at most s log(steps)
     max_z1_late: max |z_1| after the transient;  max_v: max |v|;  max_v_late: max |v| after it.
     """
 
@@ -53,6 +55,7 @@ class Integrals:
     iv2: Array
     idv2: Array
     ipen: Array
+    lse_v: Array
     max_z1_late: Array
     max_v: Array
     max_v_late: Array
@@ -180,7 +183,8 @@ def measurement_noise(sc: Scenario, k: Array) -> Array | None:
 
 def _zero_integrals(dtype: Any, batch: tuple[int, ...]) -> Integrals:
     z = jnp.zeros(batch, dtype)
-    return Integrals(z, z, z, z, z, z, z, z)
+    # lse_v starts at a large finite negative number (exp of it is 0; -inf would NaN gradients)
+    return Integrals(z, z, z, z, z, jnp.full(batch, -1e4, dtype), z, z, z)
 
 
 def init_state(sc: Scenario) -> SimState:
@@ -281,11 +285,13 @@ def _max_abs(tree: Any, nb: int) -> Array:
 
 
 def step(
-    sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState, buffer_vjp: bool = False
+    sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState, buffer_vjp: bool = False,
+    v_soft: Array | float = 0.5,
 ) -> SimState:
     """One RK4 step of the closed loop (pure).  ``a`` = 16 ς ε ||P||²; ``safe`` is a finite
     state substituted once diverged (so no inf/NaN is ever computed on a frozen trajectory);
-    ``v_limit`` is M of the effort-penalty integral; ``buffer_vjp`` uses the ring buffer's custom
+    ``v_limit`` is M of the effort-penalty integral, ``v_soft`` the softness (v units) of the
+    smooth peak ``Integrals.lse_v``; ``buffer_vjp`` uses the ring buffer's custom
     VJP (fast reverse mode, no forward mode)."""
     cfg = sc.config
     h = cfg.dt
@@ -295,7 +301,7 @@ def step(
     dyn0 = jax.tree.map(lambda a_, b_: jnp.where(s.diverged, a_, b_), safe, s.dyn)
     node_sig = _signals(sc, dyn0.x, dyn0.F)
     buf, locs = _read_stages(sc, s.buf, k, t, node_sig, buffer_vjp)
-    advance = functools.partial(_advance, sc, a, v_limit)
+    advance = functools.partial(_advance, sc, a, (v_limit, v_soft))
     if buffer_vjp:
         # the buffer is out of this function: checkpointing it per step keeps only its small
         # inputs as residuals and recomputes the RK stages in the backward pass
@@ -305,12 +311,13 @@ def step(
 
 
 def _advance(
-    sc: Scenario, a: Array, v_limit: Array, t: Array, dyn0: Dyn, node_sig: Array,
+    sc: Scenario, a: Array, limits: tuple[Array, Array], t: Array, dyn0: Dyn, node_sig: Array,
     locs: list[tuple[Array, Array, Array]], noise: Array | None, s: SimState,
 ) -> SimState:
     """The RK4 stages, ĉ projection, cost integrals and divergence check of :func:`step`, given
-    the delayed reads (``s.buf`` is not used)."""
+    the delayed reads (``s.buf`` is not used); ``limits`` = (v_limit, v_soft)."""
     cfg = sc.config
+    v_limit, v_soft = limits
     h = cfg.dt
     k = s.k
     l0, lh, l1 = locs
@@ -336,6 +343,7 @@ def _advance(
         iv2=acc.iv2 + h * v_k * v_k,
         idv2=acc.idv2 + dv * dv / h,
         ipen=acc.ipen + h * excess * excess,
+        lse_v=jnp.logaddexp(acc.lse_v, jnp.abs(v_k) / v_soft),
         max_z1_late=jnp.where(late, jnp.maximum(acc.max_z1_late, jnp.abs(z1)), acc.max_z1_late),
         max_v=jnp.maximum(acc.max_v, jnp.abs(v_k)),
         max_v_late=jnp.where(late, jnp.maximum(acc.max_v_late, jnp.abs(v_k)), acc.max_v_late),
@@ -409,12 +417,14 @@ def simulate(
     v_limit: float | Array = 25.0,
     checkpoint: bool = False,
     levels: int = 3,
+    v_soft: float | Array = 0.5,
 ) -> Result:
     """Run one closed loop (un-batched, pure, traceable: use under jit/vmap/grad).
 
     record:     names of the fields to record every ``config.stride`` steps (see ``Result``);
                 ``None`` or ``()`` records nothing (cheapest; for costs and gradients).
     v_limit:    M of the effort penalty integral (traced).
+    v_soft:     softness s (v units, traced) of the smooth peak ``Integrals.lse_v``.
     checkpoint: nested ``jax.checkpoint`` for reverse mode.  With nothing recorded the steps
                 run as a ``levels``-deep nest of scans, each level checkpointed, so the memory
                 of a gradient grows like levels * T^(1/levels) carries instead of T; with
@@ -423,7 +433,7 @@ def simulate(
 
     ``sc`` must already be validated (see :func:`rollout`).  Shapes: see :class:`Result`.
     """
-    return _run(sc, controller.c_law_gain(sc.gains), record, v_limit, checkpoint, levels)
+    return _run(sc, controller.c_law_gain(sc.gains), record, v_limit, checkpoint, levels, v_soft)
 
 
 def to_batch_last(batch: Scenario) -> Scenario:
@@ -437,6 +447,7 @@ def simulate_batch(
     v_limit: float | Array = 25.0,
     checkpoint: bool = False,
     levels: int = 3,
+    v_soft: float | Array = 0.5,
 ) -> Result:
     """Run a stacked batch (leading axis B, see :func:`jaxdsc.stack`) as one scan.
 
@@ -445,7 +456,7 @@ def simulate_batch(
     larger loops than the vmapped batch-first layout.  Result fields have the leading batch axis.
     """
     a = jax.vmap(controller.c_law_gain)(batch.gains)
-    res = _run(to_batch_last(batch), a, record, v_limit, checkpoint, levels)
+    res = _run(to_batch_last(batch), a, record, v_limit, checkpoint, levels, v_soft)
     # records are (R, ..., B) -> (B, R, ...); per-trajectory fields are already (B,)
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0) if x.ndim >= 2 else x, res)
 
@@ -457,6 +468,7 @@ def _run(
     v_limit: float | Array,
     checkpoint: bool,
     levels: int,
+    v_soft: float | Array = 0.5,
 ) -> Result:
     cfg: SimConfig = sc.config
     fields = tuple(record or ())
@@ -466,7 +478,8 @@ def _run(
     s0 = init_state(sc)
     safe = s0.dyn
     v_limit = jnp.asarray(v_limit, sc.x0.dtype)
-    body = functools.partial(step, sc, a, safe, v_limit, buffer_vjp=checkpoint)
+    v_soft = jnp.asarray(v_soft, sc.x0.dtype)
+    body = functools.partial(step, sc, a, safe, v_limit, buffer_vjp=checkpoint, v_soft=v_soft)
 
     def inner(s: SimState, _: None) -> tuple[SimState, None]:
         return body(s), None
@@ -528,13 +541,13 @@ def _prepare(sc: Scenario, dt: float | None, t_final: float | None, batched: boo
 
 
 @functools.partial(jax.jit, static_argnames=("record",))
-def _simulate_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array) -> Result:
-    return simulate(sc, record, v_limit)
+def _simulate_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array, v_soft: Array) -> Result:
+    return simulate(sc, record, v_limit, v_soft=v_soft)
 
 
 @functools.partial(jax.jit, static_argnames=("record",))
-def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array) -> Result:
-    return simulate_batch(sc, record, v_limit)
+def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array, v_soft: Array) -> Result:
+    return simulate_batch(sc, record, v_limit, v_soft=v_soft)
 
 
 def rollout(
@@ -543,13 +556,16 @@ def rollout(
     t_final: float | None = None,
     record: Sequence[str] = RECORD_FIELDS,
     v_limit: float = 25.0,
+    v_soft: float = 0.5,
 ) -> Result:
     """Validate and run one closed loop (jitted; cached across calls with equal static parts).
 
-    dt, t_final: override the scenario's step (s) and horizon (s).  Returns :class:`Result`.
+    dt, t_final: override the scenario's step (s) and horizon (s); v_limit, v_soft: M and the
+    softness of the effort integrals (see :class:`Integrals`).  Returns :class:`Result`.
     """
     sc = _prepare(sc, dt, t_final, batched=False)
-    return _simulate_jit(sc, tuple(record), jnp.asarray(v_limit, sc.x0.dtype))
+    dtype = sc.x0.dtype
+    return _simulate_jit(sc, tuple(record), jnp.asarray(v_limit, dtype), jnp.asarray(v_soft, dtype))
 
 
 def rollout_batch(
@@ -558,6 +574,7 @@ def rollout_batch(
     t_final: float | None = None,
     record: Sequence[str] = RECORD_FIELDS,
     v_limit: float = 25.0,
+    v_soft: float = 0.5,
 ) -> Result:
     """Validate once and run a stacked batch (:func:`jaxdsc.stack`) in one vmapped, jitted scan.
 
@@ -565,4 +582,5 @@ def rollout_batch(
     compiled program.
     """
     batch = _prepare(batch, dt, t_final, batched=True)
-    return _simulate_batch_jit(batch, tuple(record), jnp.asarray(v_limit, batch.x0.dtype))
+    dtype = batch.x0.dtype
+    return _simulate_batch_jit(batch, tuple(record), jnp.asarray(v_limit, dtype), jnp.asarray(v_soft, dtype))

@@ -18,6 +18,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -37,9 +38,15 @@ class CostWeights:
     J = w_track  <z_1²>/z_ref²  +  w_late <z_1²>_{t >= transient}/z_ref²
       + w_effort <v²>/v_ref²     +  w_chatter <v̇²>/vdot_ref²
       + w_sat <max(|v| - M, 0)²> (in v units²)
-    where <·> is the time average over the horizon (or the late window).  Defaults are scaled
-    so each term is O(1) for the paper's gains: z_ref = 0.006 (RMS z_1 of the paper, S-12),
-    v_ref = 10, vdot_ref = 400 1/s (the paper's ≈10 Hz chatter), M = 25 (Fig. 3, Assumption 4).
+      + w_peak max(peak_s|v| - M, 0)²   (in v units²)
+    where peak_s|v| = s log Σ_k exp(|v_k| / s) is a smooth maximum of |v| over the step grid
+    (an upper bound, above max |v| by at most s log(steps); s = ``v_soft``): the sat integral
+    barely sees a peak lasting a few steps (the start-up v(0), set by the initial error), this
+    term prices the peak itself, so tuning can keep max |v| <= M (Assumption 4).  <·> is the
+    time average over the horizon (or the late window).  Defaults are scaled so each term but
+    the peak is O(1) for the paper's gains (whose start-up peak of 45 on the nominal plant costs
+    about 400): z_ref = 0.006 (RMS z_1 of the paper, S-12), v_ref = 10, vdot_ref = 400 1/s
+    (the paper's ≈10 Hz chatter), M = 25 (Fig. 3, Assumption 4), s = 0.5.
     """
 
     track: Array = 1.0
@@ -47,10 +54,12 @@ class CostWeights:
     effort: Array = 0.1
     chatter: Array = 1.0
     sat: Array = 1.0
+    peak: Array = 1.0
     z_ref: Array = 0.006
     v_ref: Array = 10.0
     vdot_ref: Array = 400.0
     v_limit: Array = 25.0
+    v_soft: Array = 0.5
     diverged_cost: Array = 1e3
 
 
@@ -64,6 +73,7 @@ def cost_terms(res: sim.Result, w: CostWeights, t_final: float, transient: float
         "effort": w.effort * it.iv2 / (T * w.v_ref**2),
         "chatter": w.chatter * it.idv2 / (T * w.vdot_ref**2),
         "sat": w.sat * it.ipen / T,
+        "peak": w.peak * jnp.square(jnp.maximum(w.v_soft * it.lse_v - w.v_limit, 0.0)),
     }
 
 
@@ -80,7 +90,7 @@ def tracking_cost(
     w = as_float(w)
     if gains is not None:
         sc = sc.replace(gains=gains)
-    res = sim.simulate(sc, record=(), v_limit=w.v_limit, checkpoint=checkpoint)
+    res = sim.simulate(sc, record=(), v_limit=w.v_limit, checkpoint=checkpoint, v_soft=w.v_soft)
     return _cost(res, w, sc.config)
 
 
@@ -99,7 +109,8 @@ def batch_tracking_cost(
     w = as_float(weights if weights is not None else CostWeights())
     if gains is not None:
         batch = batch.replace(gains=gains)
-    res = sim.simulate_batch(batch, record=(), v_limit=w.v_limit, checkpoint=checkpoint, levels=levels)
+    res = sim.simulate_batch(batch, record=(), v_limit=w.v_limit, checkpoint=checkpoint, levels=levels,
+                               v_soft=w.v_soft)
     return _cost(res, w, batch.config)
 
 
@@ -200,7 +211,9 @@ def batch_value_and_grad(
 
     Each sample's value and gradient is computed on its own (vmap of value_and_grad), and a
     diverged or non-finite sample contributes its constant cost and a zero gradient.
-    mode: 'reverse' (nested checkpointing) or 'forward' (jacfwd; for a few gains).
+    mode: 'reverse' (nested checkpointing through the ring buffer's custom VJP) or 'forward'
+    (one batch-last pass carrying one tangent per scalar gain: memory flat in the horizon, time
+    ~ proportional to the number of tuned scalars; for a few gains).
     objective: 'mean' — the gradient of mean J; 'log' — the gradient of mean log J (each
     sample's gradient divided by its J), which keeps one badly-behaved plant whose J is 100×
     the others' from dictating the step.  The returned value is mean J either way.
@@ -231,12 +244,25 @@ def batch_value_and_grad(
             grad, (j, aux) = jax.grad(total, has_aux=True)(ub)
             return j, aux, grad
 
-        def with_value(uu: dict[str, Array], sc: Scenario) -> tuple[Array, tuple[Array, dict]]:
-            # one forward-mode pass gives the value, the aux and the derivative
-            j, aux = tracking_cost(sc, space.to_gains(uu, sc.gains), w, checkpoint=False)
+        # forward mode: one batch-last pass carrying P tangents, P = number of scalar gains.  The
+        # tangent e_p is applied to every sample's own copy of u at once: since sample b depends
+        # on its copy only, the output tangent is dJ_b/du_p for all b together.
+        nb = batch.x0.shape[0]
+        flat, unravel = jax.flatten_util.ravel_pytree(u)
+        fb = jnp.broadcast_to(flat, (nb,) + flat.shape)
+
+        def costs(fb: Array) -> tuple[Array, tuple[Array, dict]]:
+            g = jax.vmap(lambda f, g0: space.to_gains(unravel(f), g0))(fb, batch.gains)
+            j, aux = batch_tracking_cost(batch, g, w, checkpoint=False)
             return j, (j, aux)
 
-        grad, (j, aux) = jax.vmap(jax.jacfwd(with_value, has_aux=True), in_axes=(None, 0))(u, batch)
+        def along(e: Array) -> tuple[Array, tuple[Array, dict]]:
+            _, dj, jaux = jax.jvp(costs, (fb,), (jnp.broadcast_to(e, fb.shape),), has_aux=True)
+            return dj, jaux
+
+        eye = jnp.eye(flat.shape[0], dtype=flat.dtype)
+        dj, (j, aux) = jax.vmap(along, out_axes=(0, None))(eye)  # primal once, tangents (P, B)
+        grad = jax.vmap(unravel)(dj.T)
         return j, aux, grad
 
     def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array], dict[str, Array]]:

@@ -14,7 +14,7 @@ from jaxdsc.sim import Integrals, Result
 
 def _integrals(shape=()):
     z = np.zeros(shape)
-    return Integrals(z, z, z, z, z, z, z, z)
+    return Integrals(z, z, z, z, z, z, z, z, z)
 
 
 def make_result(z1, t=None, valid=None, diverged=False, t_diverged=math.inf, **fields):

@@ -111,15 +111,22 @@ def test_grad_of_vmap_equals_vmap_of_grad():
 
 
 def test_forward_mode_equals_reverse_mode():
-    sc = scenario.as_float(_short(0.05, 1e-3))
-    batch = scenario.as_float(jaxdsc.stack([sc, sc.replace(x0=jnp.array([1e-3, 0.0]))]))
-    space = tune.GainSpace(names=("tau", "sigma_c"))
-    w = scenario.as_float(tune.CostWeights())
-    u = space.to_unconstrained(sc.gains)
-    _, gr, _ = tune.batch_value_and_grad(space, "reverse")(u, batch, w)
-    _, gf, _ = tune.batch_value_and_grad(space, "forward")(u, batch, w)
-    for k in u:
-        np.testing.assert_allclose(np.asarray(gr[k]), np.asarray(gf[k]), rtol=2e-3, atol=1e-6)
+    """Forward mode (one batch-last pass with a tangent per scalar gain) == reverse mode, float64,
+    on samples that differ."""
+    with jax.enable_x64(True):
+        sc = scenario.as_float(_short(0.05, 1e-3))
+        batch = scenario.as_float(jaxdsc.stack([sc, sc.replace(x0=jnp.array([1e-3, 0.0])),
+                                                sc.replace(x0=jnp.array([-2e-3, 1e-3]))]))
+        space = tune.GainSpace(names=("lam", "tau", "sigma_c"))
+        w = scenario.as_float(tune.CostWeights(v_limit=5.0))
+        u = space.to_unconstrained(sc.gains)
+        jr, gr, ar = tune.batch_value_and_grad(space, "reverse")(u, batch, w)
+        jf, gf, af = tune.batch_value_and_grad(space, "forward")(u, batch, w)
+        np.testing.assert_allclose(np.asarray(ar["cost"]), np.asarray(af["cost"]), rtol=1e-12)
+        assert float(jr) == pytest.approx(float(jf), rel=1e-12)
+        for k in u:
+            assert np.any(np.asarray(gr[k]) != 0)
+            np.testing.assert_allclose(np.asarray(gr[k]), np.asarray(gf[k]), rtol=1e-8, atol=1e-12)
 
 
 def test_optimize_reduces_cost_and_is_deterministic():
@@ -143,3 +150,21 @@ def test_random_search_budget():
     space = tune.GainSpace(names=("tau",))
     u, trace = tune.random_search(space, batch, scenario.as_float(tune.CostWeights()), sc.gains, n_evals=5)
     assert len(trace) == 5 and all(a >= b for a, b in zip(trace, trace[1:], strict=False))
+
+
+def test_smooth_peak_bounds_max_v_and_prices_it():
+    """s * lse_v is within [max|v|, max|v| + s log(steps)]; the peak term is (that - M)_+²."""
+    sc = scenario.as_float(_short(0.2, 1e-3))
+    for soft in (0.1, 0.5, 2.0):
+        w = scenario.as_float(tune.CostWeights(v_soft=soft, v_limit=5.0))
+        res = jaxdsc.sim.simulate(sc, record=("v",), v_limit=w.v_limit, v_soft=w.v_soft)
+        it = res.integrals
+        peak = soft * float(it.lse_v)
+        vmax = float(it.max_v)
+        assert vmax == pytest.approx(np.abs(np.asarray(res.v)).max(), rel=1e-5)
+        assert vmax * (1 - 1e-6) <= peak <= vmax + soft * np.log(sc.config.steps) * (1 + 1e-6)
+        terms = tune.cost_terms(res, w, sc.config.t_final, sc.config.transient_time)
+        assert float(terms["peak"]) == pytest.approx(max(peak - 5.0, 0.0) ** 2, rel=1e-4)
+    # a limit above the peak costs nothing
+    w = scenario.as_float(tune.CostWeights(v_limit=1e3))
+    assert float(tune.tracking_cost(sc, weights=w, checkpoint=False)[1]["peak"]) == 0.0

@@ -78,7 +78,7 @@ def test_outputs_and_gains_json(full_run: Path) -> None:
             m = d["costs"][split][label]
             assert math.isfinite(m["cost"]) and m["cost"] > 0
             assert m["rms_z1"] > 0 and m["max_v"] > 0 and m["n"] == 2
-            assert set(m) >= {"track", "late", "effort", "chatter", "sat", "n_diverged"}
+            assert set(m) >= {"track", "late", "effort", "chatter", "sat", "peak", "n_diverged"}
     # the evaluation of the tuned gains on the training batch reproduces the best training cost
     assert d["costs"]["train"]["tuned"]["cost"] == pytest.approx(opt["best_train_cost"], rel=1e-3)
     assert d["costs"]["train"]["tuned"]["cost"] <= d["costs"]["train"]["paper"]["cost"] * (1 + 1e-6)
@@ -94,7 +94,8 @@ def test_outputs_and_gains_json(full_run: Path) -> None:
     s = d["settings"]
     assert (s["preset"], s["batch"], s["horizon"], s["dt"], s["seed"], s["iters"]) == ("yue2017", 2, 0.2, 1e-3, 3, 3)
     assert s["eval_seed"] == 3 + 1000 and s["schedule_iters"] == 3
-    assert s["weights"] == {"track": 1.0, "late": 0.0, "effort": 0.1, "chatter": 1.0, "sat": 1.0, "v_limit": 25.0}
+    assert s["weights"] == {"track": 1.0, "late": 0.0, "effort": 0.1, "chatter": 1.0, "sat": 1.0, "peak": 1.0,
+                              "v_limit": 25.0, "v_soft": 0.5}
     for k in ("jaxdsc", "jax", "optax", "python"):
         assert d["versions"][k]
     assert d["timestamps"]["started"] <= d["timestamps"]["finished"]
@@ -170,6 +171,7 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
     assert e.value.code == 0
     text = capsys.readouterr().out
     for opt in ("--preset", "--iters", "--batch", "--horizon", "--dt", "--eval-horizon", "--eval-dt", "--eval-batch",
-                "--seed", "--w-track", "--w-late", "--w-effort", "--w-chatter", "--w-sat", "--v-limit", "--tune",
-                "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet", "--schedule-iters"):
+                "--seed", "--w-track", "--w-late", "--w-effort", "--w-chatter", "--w-sat", "--w-peak", "--v-limit",
+                "--v-soft", "--tune", "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet",
+                "--schedule-iters"):
         assert opt in text, opt

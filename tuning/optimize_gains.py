@@ -68,7 +68,7 @@ TRAIN_KEYS = ("preset", "batch", "horizon", "dt", "seed", "weights", "tune", "lr
 
 # CLI option -> CostWeights field
 WEIGHT_OPTIONS = {"w_track": "track", "w_late": "late", "w_effort": "effort", "w_chatter": "chatter",
-                  "w_sat": "sat", "v_limit": "v_limit"}
+                  "w_sat": "sat", "w_peak": "peak", "v_limit": "v_limit", "v_soft": "v_soft"}
 
 
 class SettingsError(Exception):
@@ -149,8 +149,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of <vdot^2>/vdot_ref^2 (chattering of the control)")
     c.add_argument("--w-sat", type=_nonneg_float, default=float(w.sat), metavar="W",
                    help="weight of <max(|v| - M, 0)^2> (saturation penalty)")
+    c.add_argument("--w-peak", type=_nonneg_float, default=float(w.peak), metavar="W",
+                   help="weight of max(peak|v| - M, 0)^2, peak|v| a smooth maximum of |v| over the run")
     c.add_argument("--v-limit", type=_positive_float, default=float(w.v_limit), metavar="M",
-                   help="M of the saturation penalty (Assumption 4)")
+                   help="M of the saturation and peak penalties (Assumption 4)")
+    c.add_argument("--v-soft", type=_positive_float, default=float(w.v_soft), metavar="S",
+                   help="softness of the smooth maximum: s log sum exp(|v_k|/s), at most s log(steps) above max|v|")
 
     o = p.add_argument_group("optimiser")
     o.add_argument("--iters", type=_positive_int, default=40, metavar="N",
@@ -369,7 +373,7 @@ def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
     j, aux = tune.batch_cost(space)(u, batch, weights)
     aux = {k: np.asarray(v) for k, v in aux.items()}
     out: dict[str, Any] = {"cost": float(j)}
-    for k in ("track", "late", "effort", "chatter", "sat"):
+    for k in ("track", "late", "effort", "chatter", "sat", "peak"):
         out[k] = float(np.mean(aux[k]))
     out["rms_z1"] = float(np.mean(aux["rms_z1"]))
     out["rms_z1_max"] = float(np.max(aux["rms_z1"]))
@@ -380,12 +384,13 @@ def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
     return out
 
 
-def nominal_rollout(sc: Any, gains: Any, v_limit: float) -> Any:
+def nominal_rollout(sc: Any, gains: Any, weights: Any) -> Any:
     import jax
 
     from jaxdsc import sim
 
-    res = sim.rollout(sc.replace(gains=gains), record=RECORD, v_limit=v_limit)
+    res = sim.rollout(sc.replace(gains=gains), record=RECORD, v_limit=float(weights.v_limit),
+                      v_soft=float(weights.v_soft))
     return jax.tree.map(lambda x: None if x is None else np.asarray(x), res)
 
 
@@ -679,7 +684,7 @@ def run(args: argparse.Namespace) -> int:
     gains_of = {"paper": base_gains, "tuned": tuned_gains}
     if baseline is not None:
         gains_of["baseline"] = baseline["gains"]
-    nominal_runs = {label: nominal_rollout(eval_sc, g, float(weights.v_limit)) for label, g in gains_of.items()}
+    nominal_runs = {label: nominal_rollout(eval_sc, g, weights) for label, g in gains_of.items()}
     nominal = {label: nominal_stats(r, eval_sc, weights) for label, r in nominal_runs.items()}
     eval_wall = time.perf_counter() - t0 + eval_wall_paper
 

@@ -45,7 +45,7 @@ class CostWeights:
     term prices the peak itself, so tuning can keep max |v| <= M (Assumption 4).  <·> is the
     time average over the horizon (or the late window).  Defaults are scaled so each term but
     the peak is O(1) for the paper's gains (whose start-up peak of 45 on the nominal plant costs
-    about 400): z_ref = 0.006 (RMS z_1 of the paper, S-12), v_ref = 10, vdot_ref = 400 1/s
+    about 4000; w_peak = 10 makes staying under M worth more than any other term): z_ref = 0.006 (RMS z_1 of the paper, S-12), v_ref = 10, vdot_ref = 400 1/s
     (the paper's ≈10 Hz chatter), M = 25 (Fig. 3, Assumption 4), s = 0.5.
     """
 
@@ -54,7 +54,7 @@ class CostWeights:
     effort: Array = 0.1
     chatter: Array = 1.0
     sat: Array = 1.0
-    peak: Array = 1.0
+    peak: Array = 10.0
     z_ref: Array = 0.006
     v_ref: Array = 10.0
     vdot_ref: Array = 400.0
@@ -327,7 +327,7 @@ class TuneState(NamedTuple):
     history: list[dict[str, float]]
 
 
-def make_optimizer(lr: float = 0.05, iters: int = 100, clip: float = 1.0) -> optax.GradientTransformation:
+def make_optimizer(lr: float = 0.1, iters: int = 100, clip: float = 1.0) -> optax.GradientTransformation:
     """Adam with global-norm clipping and a warmup-cosine learning-rate schedule.
 
     ``iters`` is the schedule length (warmup over the first 10 %, from lr/10, then cosine decay

@@ -63,7 +63,10 @@ def test_grad_matches_central_differences_float64():
         sc = scenario.as_float(_short(0.1, 1e-3))
         names = ("lam", "tau", "gamma", "sigma_theta", "sigma_beta", "sigma_c", "sigma_eps", "kappa")
         space = tune.GainSpace(names=names)
-        w = scenario.as_float(tune.CostWeights(v_limit=20.0))
+        # every term active (the peak too: max|v| = 45 > M); the peak weight is kept small so that
+        # J stays O(10) and the differences' rounding (~1e-16 J/eps) stays far below small gradients
+        w = scenario.as_float(tune.CostWeights(v_limit=20.0, peak=0.01))
+        assert float(tune.tracking_cost(sc, weights=w, checkpoint=False)[1]["peak"]) > 1.0
 
         def f(u):
             return tune.tracking_cost(sc, space.to_gains(u, sc.gains), w, checkpoint=True)[0]
@@ -153,7 +156,7 @@ def test_random_search_budget():
 
 
 def test_smooth_peak_bounds_max_v_and_prices_it():
-    """s * lse_v is within [max|v|, max|v| + s log(steps)]; the peak term is (that - M)_+²."""
+    """s * lse_v is within [max|v|, max|v| + s log(steps)]; the peak term is w_peak (that - M)_+²."""
     sc = scenario.as_float(_short(0.2, 1e-3))
     for soft in (0.1, 0.5, 2.0):
         w = scenario.as_float(tune.CostWeights(v_soft=soft, v_limit=5.0))
@@ -164,7 +167,7 @@ def test_smooth_peak_bounds_max_v_and_prices_it():
         assert vmax == pytest.approx(np.abs(np.asarray(res.v)).max(), rel=1e-5)
         assert vmax * (1 - 1e-6) <= peak <= vmax + soft * np.log(sc.config.steps) * (1 + 1e-6)
         terms = tune.cost_terms(res, w, sc.config.t_final, sc.config.transient_time)
-        assert float(terms["peak"]) == pytest.approx(max(peak - 5.0, 0.0) ** 2, rel=1e-4)
+        assert float(terms["peak"]) == pytest.approx(float(w.peak) * max(peak - 5.0, 0.0) ** 2, rel=1e-4)
     # a limit above the peak costs nothing
     w = scenario.as_float(tune.CostWeights(v_limit=1e3))
     assert float(tune.tracking_cost(sc, weights=w, checkpoint=False)[1]["peak"]) == 0.0

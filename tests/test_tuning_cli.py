@@ -86,15 +86,15 @@ def test_outputs_and_gains_json(full_run: Path) -> None:
         assert set(d["nominal"][label]) >= {"cost", "chatter", "rms_z1", "max_v", "diverged"}
 
     sims = d["simulations"]
-    # forward mode: per plant and iteration one plain simulation plus one carrying the tangents
-    assert sims["gradient"]["iterations"] == 3 and sims["gradient"]["simulations"] == 3 * 2 * 2
+    # forward mode: per plant and iteration one simulation carrying the value and the tangents
+    assert sims["gradient"]["iterations"] == 3 and sims["gradient"]["simulations"] == 3 * 2
     assert sims["baseline"]["batch_cost_evaluations"] == 3 and sims["baseline"]["simulations"] == 3 * 2
     assert len(d["baseline_trace"]) == 3 and d["baseline_trace"] == sorted(d["baseline_trace"], reverse=True)
 
     s = d["settings"]
     assert (s["preset"], s["batch"], s["horizon"], s["dt"], s["seed"], s["iters"]) == ("yue2017", 2, 0.2, 1e-3, 3, 3)
     assert s["eval_seed"] == 3 + 1000 and s["schedule_iters"] == 3
-    assert s["weights"] == {"track": 1.0, "late": 0.0, "effort": 0.1, "chatter": 1.0, "sat": 1.0, "peak": 1.0,
+    assert s["weights"] == {"track": 1.0, "late": 0.0, "effort": 0.1, "chatter": 1.0, "sat": 1.0, "peak": 10.0,
                               "v_limit": 25.0, "v_soft": 0.5}
     for k in ("jaxdsc", "jax", "optax", "python"):
         assert d["versions"][k]
@@ -142,8 +142,8 @@ def test_resume_after_keyboard_interrupt_matches_uninterrupted(full_run: Path, t
 
 def test_resume_refuses_changed_settings(full_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
     before = (full_run / "checkpoint.pkl").read_bytes()
-    assert cli.main([*TINY, "--iters", "3", "--lr", "0.1", "--resume", "--out", str(full_run)]) == 2
-    assert "lr: checkpoint 0.05, now 0.1" in capsys.readouterr().err
+    assert cli.main([*TINY, "--iters", "3", "--lr", "0.2", "--resume", "--out", str(full_run)]) == 2
+    assert "lr: checkpoint 0.1, now 0.2" in capsys.readouterr().err
     assert cli.main([*TINY, "--iters", "3", "--tune", "lam", "--resume", "--out", str(full_run)]) == 2
     assert cli.main([*TINY, "--iters", "3", "--mode", "reverse", "--resume", "--out", str(full_run)]) == 2
     assert cli.main([*TINY, "--iters", "3", "--schedule-iters", "5", "--resume", "--out", str(full_run)]) == 2

@@ -157,15 +157,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="softness of the smooth maximum: s log sum exp(|v_k|/s), at most s log(steps) above max|v|")
 
     o = p.add_argument_group("optimiser")
-    o.add_argument("--iters", type=_positive_int, default=40, metavar="N",
+    o.add_argument("--iters", type=_positive_int, default=100, metavar="N",
                    help="stop after N gradient iterations (may grow on --resume)")
-    o.add_argument("--lr", type=_positive_float, default=0.05, help="peak learning rate (warmup-cosine schedule)")
+    o.add_argument("--lr", type=_positive_float, default=0.1, help="peak learning rate (warmup-cosine schedule)")
     o.add_argument("--schedule-iters", type=_positive_int, default=None, metavar="N",
                    help="length of the learning-rate schedule (default: --iters of the run that starts; on "
                         "--resume: the checkpoint's).  Fix it to extend a run later with a larger --iters and "
                         "still follow the iterates of one uninterrupted run")
     o.add_argument("--mode", choices=("reverse", "forward"), default="reverse",
-                   help="gradient mode: reverse (nested checkpointing) or forward (jacfwd; for a few gains)")
+                   help="gradient mode: reverse (nested checkpointing) or forward (one pass carrying a tangent "
+                        "per gain scalar; for a few gains)")
     o.add_argument("--objective", choices=("log", "mean"), default="log",
                    help="gradient of mean log J (robust when one plant's J dwarfs the others') or of mean J")
     o.add_argument("--patience", type=_positive_int, default=20, metavar="N",
@@ -698,7 +699,7 @@ def run(args: argparse.Namespace) -> int:
     ]
 
     # ---- simulation counts ------------------------------------------------------------------
-    grad_sims_per_sample = 1 if args.mode == "reverse" else 2
+    grad_sims_per_sample = 1  # forward mode: value and tangents in one pass
     walls_warm = iter_walls[1:] if len(iter_walls) > 1 else iter_walls
     sims = {
         "unit": "one closed-loop simulation of one plant over the training horizon "
@@ -710,8 +711,8 @@ def run(args: argparse.Namespace) -> int:
             "kind": ("each a forward pass plus a reverse (adjoint) pass; with nested checkpointing the reverse "
                      "pass also recomputes forward segments, so one is several times a forward-only simulation"
                      if args.mode == "reverse" else
-                     f"per plant and iteration: one forward-only simulation for the value and one forward-mode "
-                     f"simulation carrying {sum(int(np.size(v)) for v in u0.values())} tangents (jacfwd)"),
+                     f"per plant and iteration: one forward-mode simulation carrying the value and "
+                     f"{sum(int(np.size(v)) for v in u0.values())} tangents"),
             "wall_s_per_iteration_median": float(np.median(walls_warm)) if walls_warm else None,
         },
         "evaluation": {

@@ -514,6 +514,85 @@ def _nested_scan(f: Any, s: SimState, steps: int, levels: int) -> SimState:
     return _nested_scan(f, s, rem, levels - 1)
 
 
+def simulate_batch_jvp(
+    batch: Scenario, dgains: Any, v_limit: float | Array = 25.0, v_soft: float | Array = 0.5
+) -> tuple[Result, Integrals]:
+    """Forward-mode derivatives of a stacked batch's integrals along directions in gain space.
+
+    batch:  stacked scenarios (leading axis B, see :func:`jaxdsc.stack`).
+    dgains: a :class:`~jaxdsc.controller.Gains` of tangent directions, every leaf (D, B, ...).
+    Returns (Result without records, as :func:`simulate_batch` with ``record=()``, and the
+    directional derivatives of its :class:`Integrals`, every leaf (D, B)).
+
+    The same step as :func:`simulate` (``_advance`` differentiated by ``jax.jvp`` at every step,
+    the primal computed once for all D directions), but the tangents of the ring buffer live in
+    the *primal* buffer, stacked as (1 + D, S, L, *batch), and are written and read with it.
+    Differentiating the plain scan instead (``jax.jvp`` of :func:`simulate_batch`) makes XLA fuse
+    the tangent buffer's write into its gather and copy the whole tangent buffer twice a step
+    (22x the primal's cost per direction at B = 256).  Only the gains carry tangents: the delays,
+    and with them the buffer's read positions and weights, do not depend on them.
+    """
+    sc = to_batch_last(batch)
+    cfg = sc.config
+    h = cfg.dt
+    dtype = sc.x0.dtype
+    limits = (jnp.asarray(v_limit, dtype), jnp.asarray(v_soft, dtype))
+
+    def last(g: Any) -> Any:
+        return jax.tree.map(lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1), g)
+
+    def along(f: Any, primals: tuple, tangents: tuple, has_aux: bool = False) -> Any:
+        """f's value once and its derivative along each of the D directions (leading axis)."""
+        if has_aux:
+            def one(*ts: Any) -> Any:
+                return jax.jvp(f, primals, ts, has_aux=True)
+
+            return jax.vmap(one, out_axes=(None, 0, None))(*tangents)
+        return jax.vmap(lambda *ts: jax.jvp(f, primals, ts), out_axes=(None, 0))(*tangents)
+
+    def setup(g: Any) -> tuple:
+        s0 = init_state(sc.replace(gains=last(g)))
+        return last(g), jax.vmap(controller.c_law_gain)(g), s0.dyn, (s0.dyn, s0.u, s0.v_prev, s0.acc)
+
+    (gl, a, safe, fl), (dgl, da, dsafe, dfl) = along(setup, (batch.gains,), (dgains,))
+    s0 = init_state(sc)  # k, flags and the buffer (the history does not depend on the gains)
+    n_dir = jax.tree.leaves(dgains)[0].shape[0]
+    aug = jnp.concatenate([s0.buf[None], jnp.zeros((n_dir,) + s0.buf.shape, dtype)])
+    length = s0.buf.shape[1]
+
+    def body(carry: tuple, _: None) -> tuple:
+        (k, diverged, t_div), fl, dfl, aug = carry
+        t = k.astype(dtype) * h
+
+        def pre(safe_: Dyn, fl_: tuple) -> tuple[Dyn, Array]:
+            dyn0 = jax.tree.map(lambda a_, b_: jnp.where(diverged, a_, b_), safe_, fl_[0])
+            return dyn0, _signals(sc, dyn0.x, dyn0.F)
+
+        (dyn0, node), (ddyn0, dnode) = along(pre, (safe, fl), (dsafe, dfl))
+        locs = [delay.locate(k, _delays(sc, t + c * h) / h, c, length) for c in _STAGE_FRACS]
+        j = jnp.stack([lc[2] for lc in locs])
+        w = jnp.stack([lc[3] for lc in locs])
+        # value and tangents of the buffered signals in one buffer: write node k, then read
+        aug, past = jax.vmap(delay.write_gather_ad, in_axes=(0, None, 0, None, None))(
+            aug, k, jnp.concatenate([node[None], dnode]), j, w)
+        noise = measurement_noise(sc, k)
+
+        def post(gl_: Any, a_: Array, dyn0_: Dyn, node_: Array, past_: Array, fl_: tuple) -> tuple:
+            st = SimState(k=k, dyn=fl_[0], u=fl_[1], v_prev=fl_[2], buf=None, acc=fl_[3], diverged=diverged,
+                          t_diverged=t_div)
+            lc = [(lc_[0], lc_[1], past_[i]) for i, lc_ in enumerate(locs)]
+            new = _advance(sc.replace(gains=gl_), a_, limits, t, dyn0_, node_, lc, noise, st)
+            return (new.dyn, new.u, new.v_prev, new.acc), (new.k, new.diverged, new.t_diverged)
+
+        fl, dfl, flags = along(post, (gl, a, dyn0, node, past[0], fl), (dgl, da, ddyn0, dnode, past[1:], dfl),
+                               has_aux=True)
+        return (flags, fl, dfl, aug), None
+
+    carry = ((s0.k, s0.diverged, s0.t_diverged), fl, dfl, aug)
+    ((_, diverged, t_div), fl, dfl, _), _ = jax.lax.scan(body, carry, None, length=cfg.steps)
+    return Result(diverged=diverged, t_diverged=t_div, integrals=fl[3]), dfl[3]
+
+
 # ----------------------------------------------------------------------------------------------
 # public entry points
 # ----------------------------------------------------------------------------------------------

@@ -45,8 +45,9 @@ class CostWeights:
     term prices the peak itself, so tuning can keep max |v| <= M (Assumption 4).  <·> is the
     time average over the horizon (or the late window).  Defaults are scaled so each term but
     the peak is O(1) for the paper's gains (whose start-up peak of 45 on the nominal plant costs
-    about 4000; w_peak = 10 makes staying under M worth more than any other term): z_ref = 0.006 (RMS z_1 of the paper, S-12), v_ref = 10, vdot_ref = 400 1/s
-    (the paper's ≈10 Hz chatter), M = 25 (Fig. 3, Assumption 4), s = 0.5.
+    about 4000; w_peak = 10 makes staying under M worth more than any other term):
+    z_ref = 0.006 (RMS z_1 of the paper, S-12), v_ref = 10, vdot_ref = 400 1/s (the paper's
+    ≈10 Hz chatter), M = 25 (Fig. 3, Assumption 4), s = 0.5.
     """
 
     track: Array = 1.0
@@ -244,24 +245,23 @@ def batch_value_and_grad(
             grad, (j, aux) = jax.grad(total, has_aux=True)(ub)
             return j, aux, grad
 
-        # forward mode: one batch-last pass carrying P tangents, P = number of scalar gains.  The
-        # tangent e_p is applied to every sample's own copy of u at once: since sample b depends
-        # on its copy only, the output tangent is dJ_b/du_p for all b together.
+        # forward mode: one batch-last pass carrying one tangent per scalar of u
+        # (sim.simulate_batch_jvp).  The direction e_p perturbs every sample's own copy of u, so the
+        # output tangent is dJ_b/du_p for all b together.
         nb = batch.x0.shape[0]
         flat, unravel = jax.flatten_util.ravel_pytree(u)
         fb = jnp.broadcast_to(flat, (nb,) + flat.shape)
 
-        def costs(fb: Array) -> tuple[Array, tuple[Array, dict]]:
-            g = jax.vmap(lambda f, g0: space.to_gains(unravel(f), g0))(fb, batch.gains)
-            j, aux = batch_tracking_cost(batch, g, w, checkpoint=False)
-            return j, (j, aux)
-
-        def along(e: Array) -> tuple[Array, tuple[Array, dict]]:
-            _, dj, jaux = jax.jvp(costs, (fb,), (jnp.broadcast_to(e, fb.shape),), has_aux=True)
-            return dj, jaux
+        def gains_of(fb: Array) -> Gains:
+            return jax.vmap(lambda f, g0: space.to_gains(unravel(f), g0))(fb, batch.gains)
 
         eye = jnp.eye(flat.shape[0], dtype=flat.dtype)
-        dj, (j, aux) = jax.vmap(along, out_axes=(0, None))(eye)  # primal once, tangents (P, B)
+        g, dg = jax.vmap(lambda e: jax.jvp(gains_of, (fb,), (jnp.broadcast_to(e, fb.shape),)),
+                         out_axes=(None, 0))(eye)
+        res, dint = sim.simulate_batch_jvp(batch.replace(gains=g), dg, w.v_limit, w.v_soft)
+        j, aux = _cost(res, w, batch.config)
+        dj = jax.vmap(lambda d: jax.jvp(lambda it: _cost(res.replace(integrals=it), w, batch.config)[0],
+                                        (res.integrals,), (d,))[1])(dint)  # (P, B)
         grad = jax.vmap(unravel)(dj.T)
         return j, aux, grad
 

@@ -95,7 +95,10 @@ def test_grad_matches_central_differences_float64():
         assert checked >= 8
 
 
-def test_grad_of_vmap_equals_vmap_of_grad():
+def test_grad_of_vmap_equals_vmap_of_grad_and_forward_mode():
+    """Per-sample gradients three ways in float64 on samples that differ: jax.grad of the vmapped
+    cost, the batch-last reverse mode of batch_value_and_grad, and its forward mode (one pass with
+    a tangent per scalar gain)."""
     with jax.enable_x64(True):
         sc = scenario.as_float(_short(0.1, 1e-3))
         unc = montecarlo.default_uncertainty()
@@ -108,28 +111,14 @@ def test_grad_of_vmap_equals_vmap_of_grad():
             return jnp.mean(jax.vmap(lambda s: tune.tracking_cost(s, space.to_gains(u, s.gains), w)[0])(batch))
 
         g1 = jax.jit(jax.grad(mean_cost))(u)
-        _, g2, _ = tune.batch_value_and_grad(space)(u, batch, w)
-        for k in u:
-            np.testing.assert_allclose(np.asarray(g1[k]), np.asarray(g2[k]), rtol=1e-8)
-
-
-def test_forward_mode_equals_reverse_mode():
-    """Forward mode (one batch-last pass with a tangent per scalar gain) == reverse mode, float64,
-    on samples that differ."""
-    with jax.enable_x64(True):
-        sc = scenario.as_float(_short(0.05, 1e-3))
-        batch = scenario.as_float(jaxdsc.stack([sc, sc.replace(x0=jnp.array([1e-3, 0.0])),
-                                                sc.replace(x0=jnp.array([-2e-3, 1e-3]))]))
-        space = tune.GainSpace(names=("lam", "tau", "sigma_c"))
-        w = scenario.as_float(tune.CostWeights(v_limit=5.0))
-        u = space.to_unconstrained(sc.gains)
-        jr, gr, ar = tune.batch_value_and_grad(space, "reverse")(u, batch, w)
-        jf, gf, af = tune.batch_value_and_grad(space, "forward")(u, batch, w)
+        jr, g2, ar = tune.batch_value_and_grad(space)(u, batch, w)
+        jf, g3, af = tune.batch_value_and_grad(space, "forward")(u, batch, w)
         np.testing.assert_allclose(np.asarray(ar["cost"]), np.asarray(af["cost"]), rtol=1e-12)
         assert float(jr) == pytest.approx(float(jf), rel=1e-12)
         for k in u:
-            assert np.any(np.asarray(gr[k]) != 0)
-            np.testing.assert_allclose(np.asarray(gr[k]), np.asarray(gf[k]), rtol=1e-8, atol=1e-12)
+            assert np.any(np.asarray(g1[k]) != 0)
+            np.testing.assert_allclose(np.asarray(g1[k]), np.asarray(g2[k]), rtol=1e-8)
+            np.testing.assert_allclose(np.asarray(g3[k]), np.asarray(g2[k]), rtol=1e-8, atol=1e-12)
 
 
 def test_optimize_reduces_cost_and_is_deterministic():

@@ -145,7 +145,7 @@ def render() -> None:
         f = fwd.get((r["b"], r["horizon"]))
         ratio = f"{r['wall_s'] / f['wall_s']:.1f}" if f else "–"
         how = {"forward": "–", "jacfwd": "vmap(jacfwd), batch-first (superseded)",
-               "jvp": "batch-last, 10 tangents",
+               "jvp": "sim.simulate_batch_jvp, 10 tangents",
                "reverse": f"levels {r['levels']}" + (f", micro-batch {r['mb']}" if r["mb"] else "")}[r["what"]]
         what = {"forward": "forward cost", "reverse": "reverse-mode gradient", "jacfwd": "forward-mode gradient",
                 "jvp": "forward-mode gradient"}[r["what"]]

@@ -50,7 +50,7 @@ def make_result(z1, t, valid, diverged=False, t_diverged=np.inf, **fields):
     rec.update({k: np.asarray(v, np.float64) for k, v in fields.items()})
     z = np.zeros(z1.shape[:-1])
     return Result(diverged=np.asarray(diverged), t_diverged=np.asarray(t_diverged, np.float64),
-                  integrals=Integrals(z, z, z, z, z, z, z, z), **rec)
+                  integrals=Integrals(z, z, z, z, z, z, z, z, z), **rec)
 
 
 @pytest.fixture(scope="module")

@@ -246,6 +246,14 @@ def _derivative(
 _STAGE_FRACS = (0.0, 0.5, 1.0)  # distinct RK4 stage times t_k + c h (stages 2 and 3 coincide)
 
 
+def _stage_positions(sc: Scenario, k: Array, t: Array, length: int) -> tuple[list, Array, Array]:
+    """:func:`delay.locate` of the delayed reads at the distinct stage times of step k, and their
+    node offsets j and weights w stacked (3, S, *batch) for :func:`delay.write_gather`."""
+    h = sc.config.dt
+    locs = [delay.locate(k, _delays(sc, t + c * h) / h, c, length) for c in _STAGE_FRACS]
+    return locs, jnp.stack([lc[2] for lc in locs]), jnp.stack([lc[3] for lc in locs])
+
+
 def _read_stages(
     sc: Scenario, buf: Array, k: Array, t: Array, node_sig: Array, buffer_vjp: bool
 ) -> tuple[Array, list[tuple[Array, Array, Array]]]:
@@ -255,11 +263,7 @@ def _read_stages(
     ``buffer_vjp`` selects the custom-VJP buffer op (reverse mode; PERF_NOTES 8) — it has no JVP
     rule, so forward-mode differentiation uses the plain one.
     """
-    h = sc.config.dt
-    length = buf.shape[1]
-    locs = [delay.locate(k, _delays(sc, t + c * h) / h, c, length) for c in _STAGE_FRACS]
-    j = jnp.stack([lc[2] for lc in locs])
-    w = jnp.stack([lc[3] for lc in locs])
+    locs, j, w = _stage_positions(sc, k, t, buf.shape[1])
     op = delay.write_gather if buffer_vjp else delay.write_gather_ad
     buf, past = op(buf, k, node_sig, j, w)  # write first, then read (PERF_NOTES 1)
     return buf, [(lc[0], lc[1], past[i]) for i, lc in enumerate(locs)]
@@ -552,10 +556,10 @@ def simulate_batch_jvp(
 
     def setup(g: Any) -> tuple:
         s0 = init_state(sc.replace(gains=last(g)))
-        return last(g), jax.vmap(controller.c_law_gain)(g), s0.dyn, (s0.dyn, s0.u, s0.v_prev, s0.acc)
+        # aux: k, flags and the buffer (the history does not depend on the gains)
+        return (last(g), jax.vmap(controller.c_law_gain)(g), s0.dyn, (s0.dyn, s0.u, s0.v_prev, s0.acc)), s0
 
-    (gl, a, safe, fl), (dgl, da, dsafe, dfl) = along(setup, (batch.gains,), (dgains,))
-    s0 = init_state(sc)  # k, flags and the buffer (the history does not depend on the gains)
+    (gl, a, safe, fl), (dgl, da, dsafe, dfl), s0 = along(setup, (batch.gains,), (dgains,), has_aux=True)
     n_dir = jax.tree.leaves(dgains)[0].shape[0]
     aug = jnp.concatenate([s0.buf[None], jnp.zeros((n_dir,) + s0.buf.shape, dtype)])
     length = s0.buf.shape[1]
@@ -569,9 +573,7 @@ def simulate_batch_jvp(
             return dyn0, _signals(sc, dyn0.x, dyn0.F)
 
         (dyn0, node), (ddyn0, dnode) = along(pre, (safe, fl), (dsafe, dfl))
-        locs = [delay.locate(k, _delays(sc, t + c * h) / h, c, length) for c in _STAGE_FRACS]
-        j = jnp.stack([lc[2] for lc in locs])
-        w = jnp.stack([lc[3] for lc in locs])
+        locs, j, w = _stage_positions(sc, k, t, length)
         # value and tangents of the buffered signals in one buffer: write node k, then read
         aug, past = jax.vmap(delay.write_gather_ad, in_axes=(0, None, 0, None, None))(
             aug, k, jnp.concatenate([node[None], dnode]), j, w)

@@ -2,12 +2,13 @@
 
 For each configuration B:horizon[:micro_batch], in a fresh child process each (so the peak RSS is
 that measurement's own): wall time of the forward batch cost (``tune.batch_cost``), of its
-reverse-mode gradient (``tune.batch_value_and_grad``: ring-buffer custom VJP, per-step
-checkpoint of the RK stages, nested time checkpointing with ``--levels``, optional
-micro-batching) and optionally of the forward-mode gradient (one batch-last pass with a tangent
-per tuned scalar; rows labelled "vmap(jacfwd)" are the earlier, batch-first implementation); XLA's temporary
-allocation (``compiled.memory_analysis()``) and the child's peak RSS.  ``--predict`` adds
-compile-only memory predictions (no run) for the configurations given there.
+reverse-mode gradient (``tune.batch_value_and_grad``: ring-buffer custom VJP; time stored as a
+tape of node samples with ``--scheme tape`` (default, ``--chunk`` steps per recomputed segment)
+or as nested checkpoints with ``--scheme nested --levels``; optional micro-batching) and
+optionally of the forward-mode gradient (one batch-last pass with a tangent per tuned scalar; rows
+labelled "vmap(jacfwd)" are the earlier, batch-first implementation); XLA's temporary allocation
+(``compiled.memory_analysis()``) and the child's peak RSS.  ``--predict`` adds compile-only memory
+predictions (no run) for the configurations given there.
 
     python benchmarks/bench_grad.py --configs 1:50,256:50,1024:50:128 --forward-mode-max-b 1 \\
         --predict 1024:50,1024:50:128,1024:50:64
@@ -15,7 +16,7 @@ compile-only memory predictions (no run) for the configurations given there.
 
 Timings are one run after compilation (the long ones take minutes; short ones: best of 2).
 Every measurement is appended to ``benchmarks/grad_runs.jsonl``; the RESULTS.md section is rendered
-from the latest entry of each (what, B, horizon, micro-batch, levels), so a long configuration never
+from the latest entry of each (what, B, horizon, micro-batch, scheme), so a long configuration never
 has to be rerun to fix another row (``--render`` rebuilds the section from the file alone).
 """
 
@@ -39,7 +40,8 @@ def _parse(cfg: str) -> tuple[int, float, int | None]:
     return int(parts[0]), float(parts[1]), (int(parts[2]) if len(parts) == 3 else None)
 
 
-def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: bool) -> dict:
+def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: bool, scheme: str = "tape",
+          chunk: int = 500) -> dict:
     import jax.numpy as jnp
     from _results import peak_rss_mb, timed  # noqa: I001
 
@@ -57,12 +59,14 @@ def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: b
         raise SystemExit("'jacfwd' rows are the superseded batch-first forward mode; time 'jvp'")
     else:  # 'reverse' or 'jvp'
         mode = "forward" if what == "jvp" else "reverse"
-        fn = tune.batch_value_and_grad(space, mode, micro_batch=mb if mode == "reverse" else None, levels=levels)
+        fn = tune.batch_value_and_grad(space, mode, micro_batch=mb if mode == "reverse" else None, levels=levels,
+                                       scheme=scheme, chunk=chunk)
     t0 = time.perf_counter()
     comp = fn.lower(u, batch, w).compile()
     t_compile = time.perf_counter() - t0
     mem = comp.memory_analysis().temp_size_in_bytes / 1e9
-    out = {"what": what, "b": b, "horizon": horizon, "mb": mb, "levels": levels, "compile_s": t_compile,
+    out = {"what": what, "b": b, "horizon": horizon, "mb": mb, "levels": levels, "scheme": scheme, "chunk": chunk,
+           "compile_s": t_compile,
            "temp_gb": mem, "steps": sc.config.steps}
     if run:
         long = b * sc.config.steps > 2e7
@@ -80,8 +84,10 @@ def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: b
     return out
 
 
-def spawn(what: str, b: int, horizon: float, mb: int | None, levels: int, run: bool) -> dict:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps([what, b, horizon, mb, levels, run])]
+def spawn(what: str, b: int, horizon: float, mb: int | None, levels: int, run: bool, scheme: str = "tape",
+          chunk: int = 500) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child",
+           json.dumps([what, b, horizon, mb, levels, run, scheme, chunk])]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE)
     if proc.returncode != 0:
         raise RuntimeError(f"child {what} B={b} failed:\n{proc.stderr[-3000:]}")
@@ -93,7 +99,10 @@ def spawn(what: str, b: int, horizon: float, mb: int | None, levels: int, run: b
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--configs", default="1:1.0,64:1.0", help="comma-separated B:horizon[:micro_batch]")
-    ap.add_argument("--levels", type=int, default=3, help="nesting depth of the time checkpointing")
+    ap.add_argument("--scheme", default="tape", choices=("tape", "nested"),
+                    help="reverse-mode time checkpointing: tape of node samples, or nested checkpoints")
+    ap.add_argument("--chunk", type=int, default=500, help="steps per recomputed segment of --scheme tape")
+    ap.add_argument("--levels", type=int, default=3, help="nesting depth of --scheme nested")
     ap.add_argument("--forward-mode-max-b", type=int, default=1,
                     help="also time forward-mode gradients for B up to this (0: never)")
     ap.add_argument("--what", default="forward,reverse,jvp",
@@ -103,8 +112,7 @@ def main() -> None:
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child is not None:
-        what, b, h, mb, levels, run = json.loads(args.child)
-        print(json.dumps(child(what, b, h, mb, levels, run)))
+        print(json.dumps(child(*json.loads(args.child))))
         return
 
     if not args.render:
@@ -114,18 +122,27 @@ def main() -> None:
             if "forward" in whats:
                 spawn("forward", b, h, None, args.levels, True)
             if "reverse" in whats:
-                spawn("reverse", b, h, mb, args.levels, True)
+                spawn("reverse", b, h, mb, args.levels, True, args.scheme, args.chunk)
             if "jvp" in whats and b <= args.forward_mode_max_b:
                 spawn("jvp", b, h, None, args.levels, True)
         for cfg in filter(None, args.predict.split(",")):
             b, h, mb = _parse(cfg)
-            spawn("reverse", b, h, mb, args.levels, False)
+            spawn("reverse", b, h, mb, args.levels, False, args.scheme, args.chunk)
     render()
 
 
 def _key(r: dict) -> tuple:
-    return (r["b"], r["horizon"], {"forward": 0, "reverse": 1, "jacfwd": 2, "jvp": 3}[r["what"]], r["mb"] or 0, r["levels"],
-            "wall_s" in r)  # a compile-only prediction does not replace a timed run
+    scheme = r.get("scheme", "nested")  # rows before the tape scheme were nested checkpointing
+    detail = (r["levels"], 0) if scheme == "nested" else (0, r.get("chunk", 0))
+    return (r["b"], r["horizon"], {"forward": 0, "reverse": 1, "jacfwd": 2, "jvp": 3}[r["what"]], r["mb"] or 0,
+            scheme, *detail, "wall_s" in r)  # a compile-only prediction does not replace a timed run
+
+
+def _how(r: dict) -> str:
+    """How a reverse-mode row checkpointed time."""
+    how = (f"nested checkpoints, levels {r['levels']}" if r.get("scheme", "nested") == "nested"
+           else f"tape, chunk {r['chunk']}")
+    return how + (f", micro-batch {r['mb']}" if r["mb"] else "")
 
 
 def render() -> None:
@@ -146,7 +163,7 @@ def render() -> None:
         ratio = f"{r['wall_s'] / f['wall_s']:.1f}" if f else "–"
         how = {"forward": "–", "jacfwd": "vmap(jacfwd), batch-first (superseded)",
                "jvp": "sim.simulate_batch_jvp, 10 tangents",
-               "reverse": f"levels {r['levels']}" + (f", micro-batch {r['mb']}" if r["mb"] else "")}[r["what"]]
+               "reverse": _how(r)}[r["what"]]
         what = {"forward": "forward cost", "reverse": "reverse-mode gradient", "jacfwd": "forward-mode gradient",
                 "jvp": "forward-mode gradient"}[r["what"]]
         rows.append(f"| {r['b']} | {r['horizon']:g} | {what} | {how} | {r['compile_s']:.1f} | {r['wall_s']:.2f} | {ratio} | "
@@ -168,8 +185,8 @@ def render() -> None:
     ]
     if preds:
         body += ["", "Predicted reverse-mode temporary memory (compile only, `memory_analysis()`):", "",
-                 "| B | horizon (s) | steps | micro-batch | levels | XLA temp (GB) |", "|---|---|---|---|---|---|"]
-        body += [f"| {p['b']} | {p['horizon']:g} | {p['steps']} | {p['mb'] or '–'} | {p['levels']} | {p['temp_gb']:.2f} |"
+                 "| B | horizon (s) | steps | how | XLA temp (GB) |", "|---|---|---|---|---|"]
+        body += [f"| {p['b']} | {p['horizon']:g} | {p['steps']} | {_how(p)} | {p['temp_gb']:.2f} |"
                  for p in sorted(preds, key=_key)]
     text = "\n".join(body)
     print(text)

@@ -38,9 +38,8 @@ def main() -> None:
     designs = {"paper": sc.gains, "gradient": tune.gains_from_dict(d["tuned"], sc.gains)}
     if d.get("baseline"):
         designs["random search"] = tune.gains_from_dict(d["baseline"], sc.gains)
-    wd = d["settings"].get("weights", {})
-    w = tune.CostWeights(**wd) if wd else tune.CostWeights()
-    w = scenario.as_float(w)
+    # the acceptance is judged on the *default* cost (M = 25), whatever weights the run trained with
+    w = scenario.as_float(tune.CostWeights())
     M = float(w.v_limit)
     unc = montecarlo.default_uncertainty()
 
@@ -91,7 +90,7 @@ def main() -> None:
         "",
         "Tuning run: " + ", ".join(f"{k} {d['settings'][k]}" for k in ("batch", "horizon", "dt", "iters", "lr", "mode",
                                                                         "objective", "seed") if k in d["settings"])
-        + f"; weights {d['settings'].get('weights')} (full settings in the run's gains.json).",
+        + f"; training weights {d['settings'].get('weights')} (full settings in the run's gains.json).",
         "",
         f"Held-out: {args.n} perturbed plants (montecarlo.default_uncertainty, seed {args.seed}), "
         f"{sc.config.t_final:g} s at dt {sc.config.dt:g}; default cost weights; M = {M:g}. Evaluation wall time {wall:.0f} s.",

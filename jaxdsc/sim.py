@@ -32,6 +32,8 @@ from .scenario import Scenario, SimConfig, as_float, batch_shape, history_length
 
 Array = jax.Array
 
+TAPE_CHUNK = 500  # steps per recomputed segment of the tape reverse mode (see _tape_scan)
+
 RECORD_FIELDS = (
     "t", "y", "yr", "z1", "x", "x_hat", "v", "phi", "c_hat", "beta1_hat", "eps1_hat",
     "theta_hat_norm", "z", "alpha", "omega_hat", "valid",
@@ -288,25 +290,32 @@ def _max_abs(tree: Any, nb: int) -> Array:
     return _ops.max0(jnp.abs(_stack_lead(tree, nb)))
 
 
+def _node(sc: Scenario, safe: Dyn, s: SimState) -> tuple[Dyn, Array]:
+    """The states a step starts from (``safe`` once diverged) and the node sample (S, *batch)
+    it writes into the ring buffer."""
+    dyn0 = jax.tree.map(lambda a_, b_: jnp.where(s.diverged, a_, b_), safe, s.dyn)
+    return dyn0, _signals(sc, dyn0.x, dyn0.F)
+
+
 def step(
     sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState, buffer_vjp: bool = False,
-    v_soft: Array | float = 0.5,
+    v_soft: Array | float = 0.5, remat: bool | None = None,
 ) -> SimState:
     """One RK4 step of the closed loop (pure).  ``a`` = 16 ς ε ||P||²; ``safe`` is a finite
     state substituted once diverged (so no inf/NaN is ever computed on a frozen trajectory);
     ``v_limit`` is M of the effort-penalty integral, ``v_soft`` the softness (v units) of the
     smooth peak ``Integrals.lse_v``; ``buffer_vjp`` uses the ring buffer's custom
-    VJP (fast reverse mode, no forward mode)."""
+    VJP (fast reverse mode, no forward mode); ``remat`` (default: ``buffer_vjp``) checkpoints
+    the RK stages, so reverse mode keeps only the step's small inputs and recomputes them."""
     cfg = sc.config
     h = cfg.dt
     dtype = s.dyn.x.dtype
     k = s.k
     t = k.astype(dtype) * h
-    dyn0 = jax.tree.map(lambda a_, b_: jnp.where(s.diverged, a_, b_), safe, s.dyn)
-    node_sig = _signals(sc, dyn0.x, dyn0.F)
+    dyn0, node_sig = _node(sc, safe, s)
     buf, locs = _read_stages(sc, s.buf, k, t, node_sig, buffer_vjp)
     advance = functools.partial(_advance, sc, a, (v_limit, v_soft))
-    if buffer_vjp:
+    if buffer_vjp if remat is None else remat:
         # the buffer is out of this function: checkpointing it per step keeps only its small
         # inputs as residuals and recomputes the RK stages in the backward pass
         advance = jax.checkpoint(advance)  # type: ignore[assignment]
@@ -419,9 +428,10 @@ def simulate(
     sc: Scenario,
     record: Sequence[str] | None = RECORD_FIELDS,
     v_limit: float | Array = 25.0,
-    checkpoint: bool = False,
+    checkpoint: bool | str = False,
     levels: int = 3,
     v_soft: float | Array = 0.5,
+    chunk: int = TAPE_CHUNK,
 ) -> Result:
     """Run one closed loop (un-batched, pure, traceable: use under jit/vmap/grad).
 
@@ -429,15 +439,19 @@ def simulate(
                 ``None`` or ``()`` records nothing (cheapest; for costs and gradients).
     v_limit:    M of the effort penalty integral (traced).
     v_soft:     softness s (v units, traced) of the smooth peak ``Integrals.lse_v``.
-    checkpoint: nested ``jax.checkpoint`` for reverse mode.  With nothing recorded the steps
-                run as a ``levels``-deep nest of scans, each level checkpointed, so the memory
-                of a gradient grows like levels * T^(1/levels) carries instead of T; with
-                records, each record interval is checkpointed.
-    levels:     nesting depth used when ``checkpoint`` and nothing is recorded (default 3).
+    checkpoint: how reverse mode stores the trajectory (False: plain autodiff, O(T) buffers).
+                With nothing recorded: ``True`` or ``"tape"`` keeps a tape of the node samples
+                and the small carry every ``chunk`` steps (one recomputation; memory ≈ T × S +
+                chunk × per-step residuals; the default of the gradient path, see
+                :func:`_tape_scan`); ``"nested"`` runs the steps as a ``levels``-deep nest of
+                checkpointed scans (memory ≈ levels · T^(1/levels) buffer-sized carries,
+                ``levels`` recomputations).  With records, each record interval is checkpointed.
+    levels:     nesting depth of ``checkpoint="nested"`` (default 3).
+    chunk:      steps per recomputed segment of ``checkpoint="tape"``.
 
     ``sc`` must already be validated (see :func:`rollout`).  Shapes: see :class:`Result`.
     """
-    return _run(sc, controller.c_law_gain(sc.gains), record, v_limit, checkpoint, levels, v_soft)
+    return _run(sc, controller.c_law_gain(sc.gains), record, v_limit, checkpoint, levels, v_soft, chunk)
 
 
 def to_batch_last(batch: Scenario) -> Scenario:
@@ -449,9 +463,10 @@ def simulate_batch(
     batch: Scenario,
     record: Sequence[str] | None = RECORD_FIELDS,
     v_limit: float | Array = 25.0,
-    checkpoint: bool = False,
+    checkpoint: bool | str = False,
     levels: int = 3,
     v_soft: float | Array = 0.5,
+    chunk: int = TAPE_CHUNK,
 ) -> Result:
     """Run a stacked batch (leading axis B, see :func:`jaxdsc.stack`) as one scan.
 
@@ -460,7 +475,7 @@ def simulate_batch(
     larger loops than the vmapped batch-first layout.  Result fields have the leading batch axis.
     """
     a = jax.vmap(controller.c_law_gain)(batch.gains)
-    res = _run(to_batch_last(batch), a, record, v_limit, checkpoint, levels, v_soft)
+    res = _run(to_batch_last(batch), a, record, v_limit, checkpoint, levels, v_soft, chunk)
     # records are (R, ..., B) -> (B, R, ...); per-trajectory fields are already (B,)
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0) if x.ndim >= 2 else x, res)
 
@@ -470,11 +485,14 @@ def _run(
     a: Array,
     record: Sequence[str] | None,
     v_limit: float | Array,
-    checkpoint: bool,
+    checkpoint: bool | str,
     levels: int,
     v_soft: float | Array = 0.5,
+    chunk: int = TAPE_CHUNK,
 ) -> Result:
     cfg: SimConfig = sc.config
+    if checkpoint not in (False, True, "tape", "nested"):
+        raise ValueError(f"checkpoint must be False, True, 'tape' or 'nested' (got {checkpoint!r})")
     fields = tuple(record or ())
     bad = set(fields) - set(RECORD_FIELDS)
     if bad:
@@ -493,7 +511,10 @@ def _run(
         return s, _observe(sc, s, fields)
 
     if checkpoint and not fields:
-        s_final = _nested_scan(body, s0, cfg.steps, levels)
+        if checkpoint == "nested":
+            s_final = _nested_scan(body, s0, cfg.steps, levels)
+        else:
+            s_final = _tape_scan(sc, a, (v_limit, v_soft), chunk)
         return Result(diverged=s_final.diverged, t_diverged=s_final.t_diverged, integrals=s_final.acc)
     if checkpoint:
         interval = jax.checkpoint(interval)  # type: ignore[assignment]
@@ -516,6 +537,135 @@ def _nested_scan(f: Any, s: SimState, steps: int, levels: int) -> SimState:
     inner_fn = jax.checkpoint(lambda c: _nested_scan(f, c, inner, levels - 1))
     s = jax.lax.scan(lambda c, _: (inner_fn(c), None), s, None, length=m)[0]
     return _nested_scan(f, s, rem, levels - 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# reverse mode with a tape of node samples
+# ----------------------------------------------------------------------------------------------
+
+
+def _buffer_at(buf0: Array, tape: Array, k0: Array) -> Array:
+    """The ring buffer at the start of step ``k0`` (before its write), rebuilt from the initial
+    buffer ``buf0`` (S, L, *batch) and the tape (T, S, *batch) of the node samples that steps
+    0 .. T-1 wrote: column c holds the latest node n < k0 with n = c (mod L), or its initial
+    value when no step has written it yet."""
+    length = buf0.shape[1]
+    n = k0 - 1 - jnp.remainder(k0 - 1 - jnp.arange(length), length)  # (L,)
+    vals = jnp.moveaxis(jnp.take(tape, jnp.maximum(n, 0), axis=0), 0, 1)  # (S, L, *batch)
+    have = (n >= 0).reshape((1, length) + (1,) * (buf0.ndim - 2))
+    return jnp.where(have, vals, buf0)
+
+
+def _float_part(s: SimState) -> tuple:
+    """The differentiable fields of a carry (everything but k, diverged and buf)."""
+    return (s.dyn, s.u, s.v_prev, s.acc, s.t_diverged)
+
+
+def _with_float(fp: tuple, k: Array, diverged: Array, buf: Array | None) -> SimState:
+    dyn, u, v_prev, acc, t_div = fp
+    return SimState(k=k, dyn=dyn, u=u, v_prev=v_prev, buf=buf, acc=acc, diverged=diverged, t_diverged=t_div)
+
+
+def _segment_length(steps: int, chunk: int) -> int:
+    """``chunk`` (clipped to [1, steps]), lowered to a divisor of ``steps`` if one lies in
+    [chunk/2, chunk]: without a shorter tail segment the step is compiled into fewer loops."""
+    chunk = max(1, min(int(chunk), steps))
+    for d in range(chunk, (chunk + 1) // 2 - 1, -1):
+        if d > 0 and steps % d == 0:
+            return d
+    return chunk
+
+
+def _tape_scan(sc: Scenario, a: Array, limits: tuple[Array, Array], chunk: int) -> SimState:
+    """The carry (``buf=None``) after ``config.steps`` steps, with a reverse-mode rule that
+    needs no buffer-sized checkpoints.
+
+    The carry is ~40 numbers per trajectory plus the ring buffer (S × L, 22,412 numbers in the
+    example at the default step), so checkpointing carries means checkpointing buffers.  Every
+    buffer the step ever holds is, however, a window of the node samples written so far.  The
+    forward pass of the gradient therefore keeps a *tape* of those samples (T × S per
+    trajectory, written in place by the scan) and the small carry every ``chunk`` steps.  The
+    backward pass walks the chunks in reverse: it rebuilds the chunk's starting buffer from the
+    tape (:func:`_buffer_at`), recomputes the chunk with its residuals (the ring buffer's custom
+    VJP, no per-step rematerialisation) and pulls the cotangents of the carry, of the
+    buffer and of the scenario back through it.  Cost: one forward pass, one recomputation and
+    one backward pass; memory: tape + chunk × per-step residuals, independent of L.
+    """
+    steps = sc.config.steps
+    chunk = _segment_length(steps, chunk)
+    n_full, rem = divmod(steps, chunk)
+    p = (sc, a, limits)
+    for leaf in jax.tree.leaves(p):
+        if not jnp.issubdtype(jnp.result_type(leaf), jnp.inexact):
+            raise ValueError(f"tape reverse mode needs a floating-point scenario (got a {jnp.result_type(leaf)} leaf)")
+
+    def parts(p_: tuple, grad: bool) -> tuple[Scenario, SimState, Any]:
+        sc_, a_, (vl, vs) = p_
+        s0 = init_state(sc_)
+        return sc_, s0, functools.partial(step, sc_, a_, s0.dyn, vl, v_soft=vs, buffer_vjp=grad, remat=False)
+
+    def scan_n(body: Any, s: SimState, n: int) -> SimState:
+        return jax.lax.scan(lambda c, _: (body(c), None), s, None, length=n)[0]
+
+    @jax.custom_vjp
+    def run(p_: tuple) -> SimState:
+        _, s0, body = parts(p_, False)
+        return scan_n(body, s0, steps).replace(buf=None)
+
+    def run_fwd(p_: tuple) -> tuple[SimState, tuple]:
+        sc_, s0, body = parts(p_, False)
+
+        def one(s: SimState, _: None) -> tuple[SimState, Array]:
+            return body(s), _node(sc_, s0.dyn, s)[1]
+
+        def block(s: SimState, _: None) -> tuple[SimState, tuple[SimState, Array]]:
+            s_next, sig = jax.lax.scan(one, s, None, length=chunk)
+            return s_next, (s.replace(buf=None), sig)
+
+        s, (starts, sig) = jax.lax.scan(block, s0, None, length=n_full)
+        tail = s.replace(buf=None)
+        s, sig_tail = jax.lax.scan(one, s, None, length=rem)
+        tape = jnp.concatenate([sig.reshape((n_full * chunk,) + sig.shape[2:]), sig_tail])
+        return s.replace(buf=None), (p_, starts, tail, tape)
+
+    def run_bwd(res: tuple, ct: SimState) -> tuple[tuple]:
+        p_, starts, tail, tape = res
+        buf0 = init_state(p_[0]).buf
+
+        def pull(n: int, start: SimState, k0: Array, cts: tuple) -> tuple:
+            def seg(q: tuple, fp: tuple, buf: Array) -> tuple[tuple, Array]:
+                _, _, body = parts(q, True)
+                s = scan_n(body, _with_float(fp, start.k, start.diverged, buf), n)
+                return _float_part(s), s.buf
+
+            _, vjp = jax.vjp(seg, p_, _float_part(start), _buffer_at(buf0, tape, k0))
+            return vjp(cts)
+
+        add = functools.partial(jax.tree.map, jnp.add)
+        d_p = jax.tree.map(jnp.zeros_like, p_)
+        cts = (_float_part(ct), jnp.zeros_like(buf0))
+        if rem:
+            d, *cts = pull(rem, tail, jnp.asarray(n_full * chunk), cts)
+            d_p = add(d_p, d)
+
+        def back(carry: tuple, xs: tuple) -> tuple[tuple, None]:
+            d_p_, cts_ = carry
+            j, start = xs
+            d, *cts_ = pull(chunk, start, j * chunk, tuple(cts_))
+            return (add(d_p_, d), tuple(cts_)), None
+
+        (d_p, cts), _ = jax.lax.scan(back, (d_p, tuple(cts)), (jnp.arange(n_full), starts), reverse=True)
+
+        def first(q: tuple) -> tuple[tuple, Array]:
+            s0 = init_state(q[0])
+            return _float_part(s0), s0.buf
+
+        _, vjp0 = jax.vjp(first, p_)
+        (d0,) = vjp0(tuple(cts))
+        return (add(d_p, d0),)
+
+    run.defvjp(run_fwd, run_bwd)
+    return run(p)
 
 
 def simulate_batch_jvp(

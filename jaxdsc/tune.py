@@ -3,8 +3,8 @@
 * :func:`tracking_cost` — differentiable cost of one closed loop from the scan's integrals.
 * :class:`GainSpace` — an unconstrained parametrisation of the selected gains (log-space,
   squashed into user bounds) and the map back to :class:`~jaxdsc.controller.Gains`.
-* :func:`batch_value_and_grad` — per-sample value and gradient (reverse mode with nested
-  checkpointing, or forward mode), diverged samples masked so one bad sample never NaNs a batch.
+* :func:`batch_value_and_grad` — per-sample value and gradient (reverse mode through a tape
+  of node samples, or forward mode), diverged samples masked so one bad sample never NaNs a batch.
 * :func:`optimize` — Adam + clipping + cosine schedule + early stopping, resumable.
 * :func:`random_search` — derivative-free baseline with the same simulation budget.
 """
@@ -82,11 +82,12 @@ def tracking_cost(
     sc: Scenario,
     gains: Gains | None = None,
     weights: CostWeights | None = None,
-    checkpoint: bool = True,
+    checkpoint: bool | str = True,
 ) -> tuple[Array, dict[str, Array]]:
     """Cost J of one closed loop (pure; use under jit/grad/vmap).  Returns (J, aux) with the
     terms, ``diverged`` and ``rms_z1``.  A diverged loop costs ``diverged_cost`` (finite,
-    constant: its gradient is zero) — see :func:`batch_value_and_grad` for the masking."""
+    constant: its gradient is zero) — see :func:`batch_value_and_grad` for the masking.
+    ``checkpoint``: the reverse-mode scheme (see :func:`jaxdsc.sim.simulate`)."""
     w = weights if weights is not None else CostWeights()
     w = as_float(w)
     if gains is not None:
@@ -99,19 +100,20 @@ def batch_tracking_cost(
     batch: Scenario,
     gains: Gains | None = None,
     weights: CostWeights | None = None,
-    checkpoint: bool = True,
+    checkpoint: bool | str = True,
     levels: int = 3,
+    chunk: int = sim.TAPE_CHUNK,
 ) -> tuple[Array, dict[str, Array]]:
     """:func:`tracking_cost` of every closed loop of a stacked batch (leading axis B) in one
     batch-last scan (:func:`jaxdsc.sim.simulate_batch`): the same numbers as
     ``jax.vmap(tracking_cost)``, faster, and with reverse mode through the ring buffer's custom
-    VJP.  ``gains``: stacked (B, ...) gains or None (the batch's own); ``levels``: depth of the
-    nested checkpointing (see :func:`jaxdsc.sim.simulate`).  Returns (J (B,), aux)."""
+    VJP.  ``gains``: stacked (B, ...) gains or None (the batch's own); ``checkpoint``, ``levels``,
+    ``chunk``: the reverse-mode scheme (see :func:`jaxdsc.sim.simulate`).  Returns (J (B,), aux)."""
     w = as_float(weights if weights is not None else CostWeights())
     if gains is not None:
         batch = batch.replace(gains=gains)
     res = sim.simulate_batch(batch, record=(), v_limit=w.v_limit, checkpoint=checkpoint, levels=levels,
-                               v_soft=w.v_soft)
+                               v_soft=w.v_soft, chunk=chunk)
     return _cost(res, w, batch.config)
 
 
@@ -207,12 +209,14 @@ def batch_value_and_grad(
     objective: str = "mean",
     micro_batch: int | None = None,
     levels: int = 3,
+    scheme: str = "tape",
+    chunk: int = sim.TAPE_CHUNK,
 ) -> Callable[[dict[str, Array], Scenario, CostWeights], tuple[Array, dict[str, Array], dict[str, Array]]]:
     """A jitted ``f(u, batch, weights) -> (mean J, mean grad wrt u, per-sample aux)``.
 
     Each sample's value and gradient is computed on its own (vmap of value_and_grad), and a
     diverged or non-finite sample contributes its constant cost and a zero gradient.
-    mode: 'reverse' (nested checkpointing through the ring buffer's custom VJP) or 'forward'
+    mode: 'reverse' (through the ring buffer's custom VJP; time checkpointing by ``scheme``) or 'forward'
     (one batch-last pass carrying one tangent per scalar gain: memory flat in the horizon, time
     ~ proportional to the number of tuned scalars; for a few gains).
     objective: 'mean' — the gradient of mean J; 'log' — the gradient of mean log J (each
@@ -220,9 +224,14 @@ def batch_value_and_grad(
     the others' from dictating the step.  The returned value is mean J either way.
     micro_batch: evaluate the batch in sequential slices of this many samples (gradient
     accumulation): peak memory is that of one slice, the result is the same.  None: all at once.
-    levels: nesting depth of the reverse-mode checkpointing (2: fewer recomputations, memory
-    ~ 2 sqrt(T) buffer-sized carries per sample; 3: ~ 3 T^(1/3)).
+    scheme: how reverse mode stores the trajectory: 'tape' (default; a tape of the node samples
+    and the small carry every ``chunk`` steps, one recomputation, memory ~ T × S + chunk
+    steps of residuals per sample) or 'nested' (``levels``-deep nested checkpointing, memory
+    ~ levels T^(1/levels) buffer-sized carries per sample, ``levels`` recomputations).  See
+    :func:`jaxdsc.sim.simulate`.
     """
+    if scheme not in ("tape", "nested"):
+        raise ValueError(f"scheme must be 'tape' or 'nested' (got {scheme!r})")
     if mode not in ("reverse", "forward"):
         raise ValueError(f"mode must be 'reverse' or 'forward' (got {mode!r})")
     if objective not in ("mean", "log"):
@@ -239,7 +248,7 @@ def batch_value_and_grad(
 
             def total(ub: dict[str, Array]) -> tuple[Array, tuple[Array, dict]]:
                 g = jax.vmap(space.to_gains)(ub, batch.gains)
-                j, aux = batch_tracking_cost(batch, g, w, checkpoint=True, levels=levels)
+                j, aux = batch_tracking_cost(batch, g, w, checkpoint=scheme, levels=levels, chunk=chunk)
                 return jnp.sum(j), (j, aux)
 
             grad, (j, aux) = jax.grad(total, has_aux=True)(ub)

@@ -165,8 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "--resume: the checkpoint's).  Fix it to extend a run later with a larger --iters and "
                         "still follow the iterates of one uninterrupted run")
     o.add_argument("--mode", choices=("reverse", "forward"), default="reverse",
-                   help="gradient mode: reverse (nested checkpointing) or forward (one pass carrying a tangent "
-                        "per gain scalar; for a few gains)")
+                   help="gradient mode: reverse (adjoint through a tape of the delayed signals) or forward "
+                        "(one pass carrying a tangent per gain scalar; for a few gains)")
     o.add_argument("--objective", choices=("log", "mean"), default="log",
                    help="gradient of mean log J (robust when one plant's J dwarfs the others') or of mean J")
     o.add_argument("--patience", type=_positive_int, default=20, metavar="N",
@@ -708,8 +708,8 @@ def run(args: argparse.Namespace) -> int:
             "iterations": n_iter,
             "iterations_this_session": session_iters,
             "simulations": n_iter * args.batch * grad_sims_per_sample,
-            "kind": ("each a forward pass plus a reverse (adjoint) pass; with nested checkpointing the reverse "
-                     "pass also recomputes forward segments, so one is several times a forward-only simulation"
+            "kind": ("each a forward pass plus a reverse (adjoint) pass; the reverse pass also recomputes the "
+                     "trajectory segment by segment from a tape, so one is several times a forward-only simulation"
                      if args.mode == "reverse" else
                      f"per plant and iteration: one forward-mode simulation carrying the value and "
                      f"{sum(int(np.size(v)) for v in u0.values())} tangents"),

@@ -150,16 +150,21 @@ def render() -> None:
     from jaxdsc import tune
 
     latest: dict[tuple, dict] = {}
+    fwd: dict[tuple, dict] = {}  # forward passes by (B, horizon, date): ratios only within one day's machine
     for line in RUNS.read_text().splitlines():
         if line.strip():
             r = json.loads(line)
             latest[_key(r)] = r
+            if r["what"] == "forward" and "wall_s" in r:
+                fwd[(r["b"], r["horizon"], r.get("date"))] = r
     runs = [r for r in latest.values() if "wall_s" in r]
     preds = [r for r in latest.values() if "wall_s" not in r and r["what"] == "reverse"]
-    fwd = {(r["b"], r["horizon"]): r for r in runs if r["what"] == "forward"}
+    runs += [r for r in fwd.values() if r not in runs and any(
+        q["b"] == r["b"] and q["horizon"] == r["horizon"] and q.get("date") == r.get("date") and q["what"] != "forward"
+        for q in runs)]  # an older forward row stays while a gradient row of its day refers to it
     rows = []
-    for r in sorted(runs, key=_key):
-        f = fwd.get((r["b"], r["horizon"]))
+    for r in sorted(runs, key=lambda r: (_key(r), r.get("date", ""))):
+        f = fwd.get((r["b"], r["horizon"], r.get("date")))
         ratio = f"{r['wall_s'] / f['wall_s']:.1f}" if f else "–"
         how = {"forward": "–", "jacfwd": "vmap(jacfwd), batch-first (superseded)",
                "jvp": "sim.simulate_batch_jvp, 10 tangents",
@@ -177,7 +182,9 @@ def render() -> None:
         f"(`montecarlo.default_uncertainty()`), default step 2.5e-4 s; gradient w.r.t. {len(tune.DEFAULT_TUNED)} "
         f"gain groups ({', '.join(tune.DEFAULT_TUNED)}; 10 scalars). Each row is a fresh process: wall time of one "
         "call after compilation (best of 2 when short), XLA temp allocation, and the process's peak RSS (which "
-        "includes the compiler's own memory). Raw data: `benchmarks/grad_runs.jsonl`.",
+        "includes the compiler's own memory). \"× forward\" divides by the forward pass timed on the same day "
+        "(rows dated 2026-12-14 ran on an AMD EPYC, later ones on an Intel Xeon @ 2.00GHz, both 2 cores). "
+        "Raw data: `benchmarks/grad_runs.jsonl`.",
         "",
         "| B | horizon (s) | what | how | compile (s) | wall (s) | × forward | XLA temp (GB) | peak RSS (MB) | date |",
         "|---|---|---|---|---|---|---|---|---|---|",

@@ -290,10 +290,10 @@ def _max_abs(tree: Any, nb: int) -> Array:
     return _ops.max0(jnp.abs(_stack_lead(tree, nb)))
 
 
-def _node(sc: Scenario, safe: Dyn, s: SimState) -> tuple[Dyn, Array]:
+def _node(sc: Scenario, safe: Dyn, dyn: Dyn, diverged: Array) -> tuple[Dyn, Array]:
     """The states a step starts from (``safe`` once diverged) and the node sample (S, *batch)
     it writes into the ring buffer."""
-    dyn0 = jax.tree.map(lambda a_, b_: jnp.where(s.diverged, a_, b_), safe, s.dyn)
+    dyn0 = jax.tree.map(lambda a_, b_: jnp.where(diverged, a_, b_), safe, dyn)
     return dyn0, _signals(sc, dyn0.x, dyn0.F)
 
 
@@ -312,7 +312,7 @@ def step(
     dtype = s.dyn.x.dtype
     k = s.k
     t = k.astype(dtype) * h
-    dyn0, node_sig = _node(sc, safe, s)
+    dyn0, node_sig = _node(sc, safe, s.dyn, s.diverged)
     buf, locs = _read_stages(sc, s.buf, k, t, node_sig, buffer_vjp)
     advance = functools.partial(_advance, sc, a, (v_limit, v_soft))
     if buffer_vjp if remat is None else remat:
@@ -616,7 +616,7 @@ def _tape_scan(sc: Scenario, a: Array, limits: tuple[Array, Array], chunk: int) 
         sc_, s0, body = parts(p_, False)
 
         def one(s: SimState, _: None) -> tuple[SimState, Array]:
-            return body(s), _node(sc_, s0.dyn, s)[1]
+            return body(s), _node(sc_, s0.dyn, s.dyn, s.diverged)[1]
 
         def block(s: SimState, _: None) -> tuple[SimState, tuple[SimState, Array]]:
             s_next, sig = jax.lax.scan(one, s, None, length=chunk)
@@ -719,8 +719,7 @@ def simulate_batch_jvp(
         t = k.astype(dtype) * h
 
         def pre(safe_: Dyn, fl_: tuple) -> tuple[Dyn, Array]:
-            dyn0 = jax.tree.map(lambda a_, b_: jnp.where(diverged, a_, b_), safe_, fl_[0])
-            return dyn0, _signals(sc, dyn0.x, dyn0.F)
+            return _node(sc, safe_, fl_[0], diverged)
 
         (dyn0, node), (ddyn0, dnode) = along(pre, (safe, fl), (dsafe, dfl))
         locs, j, w = _stage_positions(sc, k, t, length)

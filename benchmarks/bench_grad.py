@@ -31,6 +31,9 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 RUNS = HERE / "grad_runs.jsonl"
+# the gains differentiated in every row (fixed, so rows of different dates stay comparable: the
+# tuner's default set, tune.DEFAULT_TUNED, may grow)
+GRAD_NAMES = ("lam", "tau", "gamma", "sigma_theta", "sigma_beta", "sigma_c", "sigma_eps")
 
 
 def _parse(cfg: str) -> tuple[int, float, int | None]:
@@ -50,7 +53,7 @@ def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: b
 
     sc = scenario.as_float(jaxdsc.presets.yue2017(t_final=horizon))
     batch = scenario.as_float(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(b), 0))
-    space = tune.GainSpace()
+    space = tune.GainSpace(names=GRAD_NAMES)
     u = space.to_unconstrained(sc.gains)
     w = scenario.as_float(tune.CostWeights())
     if what == "forward":
@@ -147,7 +150,6 @@ def _how(r: dict) -> str:
 
 def render() -> None:
     from _results import machine, write_section  # noqa: I001
-    from jaxdsc import tune
 
     latest: dict[tuple, dict] = {}
     fwd: dict[tuple, dict] = {}  # forward passes by (B, horizon, date): ratios only within one day's machine
@@ -179,8 +181,8 @@ def render() -> None:
         machine(),
         "",
         f"Cost = `tune.tracking_cost` with default weights, mean over B perturbed plants "
-        f"(`montecarlo.default_uncertainty()`), default step 2.5e-4 s; gradient w.r.t. {len(tune.DEFAULT_TUNED)} "
-        f"gain groups ({', '.join(tune.DEFAULT_TUNED)}; 10 scalars). Each row is a fresh process: wall time of one "
+        f"(`montecarlo.default_uncertainty()`), default step 2.5e-4 s; gradient w.r.t. {len(GRAD_NAMES)} "
+        f"gain groups ({', '.join(GRAD_NAMES)}; 10 scalars). Each row is a fresh process: wall time of one "
         "call after compilation (best of 2 when short), XLA temp allocation, and the process's peak RSS (which "
         "includes the compiler's own memory). \"× forward\" divides by the forward pass timed on the same day "
         "(rows dated 2026-12-14 ran on an AMD EPYC, later ones on an Intel Xeon @ 2.00GHz, both 2 cores). "

@@ -35,7 +35,10 @@ def main() -> None:
     args = ap.parse_args()
     d = json.loads((Path(args.run) / "gains.json").read_text())
     sc = scenario.as_float(presets.get(d["preset"]))
-    designs = {"paper": sc.gains, "gradient": tune.gains_from_dict(d["tuned"], sc.gains)}
+    designs = {"paper": sc.gains}
+    if d.get("start"):  # a run started from an earlier run's gains (optimize_gains.py --init)
+        designs["start (--init)"] = tune.gains_from_dict(d["start"], sc.gains)
+    designs["gradient"] = tune.gains_from_dict(d["tuned"], sc.gains)
     if d.get("baseline"):
         designs["random search"] = tune.gains_from_dict(d["baseline"], sc.gains)
     # the acceptance is judged on the *default* cost (M = 25), whatever weights the run trained with
@@ -89,7 +92,8 @@ def main() -> None:
         machine(),
         "",
         "Tuning run: " + ", ".join(f"{k} {d['settings'][k]}" for k in ("batch", "horizon", "dt", "iters", "lr", "mode",
-                                                                        "objective", "seed") if k in d["settings"])
+                                                                        "objective", "seed", "tune") if k in d["settings"])
+        + (f"; started from the tuned gains of {d['init']} (--init)" if d.get("init") else "")
         + f"; training weights {d['settings'].get('weights')} (full settings in the run's gains.json).",
         "",
         f"Held-out: {args.n} perturbed plants (montecarlo.default_uncertainty, seed {args.seed}), "

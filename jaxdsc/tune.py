@@ -145,6 +145,9 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "ell": (1e-2, 10.0),
     "varsigma": (1e-6, 1.0),
     "K": (0.1, 100.0),
+    # floor of the ĉ projection (S-8): v = N/ĉ is at most |N|/ĉ_min, so ĉ_min bounds the start-up
+    # peak of v.  Its upper bound must stay <= ĉ(0) (5 in yue2017); :func:`optimize` checks it.
+    "c_min": (0.05, 2.5),
 }
 DEFAULT_TUNED = ("lam", "tau", "gamma", "sigma_theta", "sigma_beta", "sigma_c", "sigma_eps")
 
@@ -195,6 +198,16 @@ class GainSpace:
             lo, hi = self.bound(nme)
             changes[nme] = jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * jax.nn.sigmoid(u[nme]))
         return base.replace(**changes)
+
+    def check(self, batch: Scenario) -> None:
+        """Raise ValueError if a gain inside its bounds could break ``batch``'s invariants:
+        ĉ_min's upper bound must not exceed ĉ(0) (the projection starts inside [ĉ_min, ∞))."""
+        if "c_min" in self.names and batch.config.projection:
+            hi = self.bound("c_min")[1]
+            c0 = float(np.min(np.asarray(batch.init.c0)))
+            if hi > c0:
+                raise ValueError(f"bounds for 'c_min': upper bound {hi} exceeds the scenario's ĉ(0) = {c0} "
+                                 f"(init.c0); allowed: hi <= {c0}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -368,6 +381,7 @@ def optimize(
     batch cost.  ``callback(state, row)`` runs after each iteration (checkpointing, progress).
     Deterministic: the same inputs give the same iterates (so a resumed run ends identically).
     """
+    space.check(train)
     vg = batch_value_and_grad(space, mode, objective)
     while state.it < iters and state.stale < patience:
         j, grad, aux = vg(state.u, train, weights)
@@ -407,6 +421,7 @@ def random_search(
     the scale when nothing improves.  ``n_evals`` counts batch-cost evaluations (each one
     simulates the whole training batch, like one gradient iteration's forward pass).
     Returns (best u, best cost after each evaluation)."""
+    space.check(train)
     cost = batch_cost(space)
     rng = np.random.default_rng(seed)
     u = space.to_unconstrained(as_float(base))

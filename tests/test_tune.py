@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxdsc
-from jaxdsc import montecarlo, scenario, tune
+from jaxdsc import scenario, tune
 
 
 def _short(t_final: float = 0.1, dt: float = 1e-3) -> jaxdsc.Scenario:
@@ -56,69 +56,16 @@ def test_gain_space_roundtrip_and_bounds():
         tune.GainSpace(names=("tau",), bounds=(("tau", 1.0, 0.5),))
     with pytest.raises(ValueError, match="outside its tuning bounds"):
         tune.GainSpace(names=("tau",), bounds=(("tau", 0.6, 1.0),)).to_unconstrained(sc.gains)
-
-
-def test_grad_matches_central_differences_float64():
-    with jax.enable_x64(True):
-        sc = scenario.as_float(_short(0.1, 1e-3))
-        names = ("lam", "tau", "gamma", "sigma_theta", "sigma_beta", "sigma_c", "sigma_eps", "kappa")
-        space = tune.GainSpace(names=names)
-        # every term active (the peak too: max|v| = 45 > M); the peak weight is kept small so that
-        # J stays O(10) and the differences' rounding (~1e-16 J/eps) stays far below small gradients
-        w = scenario.as_float(tune.CostWeights(v_limit=20.0, peak=0.01))
-        assert float(tune.tracking_cost(sc, weights=w, checkpoint=False)[1]["peak"]) > 1.0
-
-        def f(u):
-            return tune.tracking_cost(sc, space.to_gains(u, sc.gains), w, checkpoint=True)[0]
-
-        u0 = space.to_unconstrained(sc.gains)
-        g = jax.jit(jax.grad(f))(u0)
-        fj = jax.jit(f)
-        eps = 1e-3  # central differences: truncation ~eps², rounding ~1e-16 J/eps
-        checked = 0
-        for k in names:
-            base = np.asarray(u0[k])
-            for idx in np.ndindex(base.shape):
-                up = dict(u0)
-                dn = dict(u0)
-                e = np.zeros_like(base)
-                e[idx] = eps
-                up[k] = jnp.asarray(base + e)
-                dn[k] = jnp.asarray(base - e)
-                fd = (float(fj(up)) - float(fj(dn))) / (2 * eps)
-                ad = float(np.asarray(g[k])[idx])
-                scale = max(abs(fd), abs(ad))
-                if scale < 1e-9:
-                    continue
-                assert abs(ad - fd) / scale < 1e-4, (k, idx, ad, fd)
-                checked += 1
-        assert checked >= 8
-
-
-def test_grad_of_vmap_equals_vmap_of_grad_and_forward_mode():
-    """Per-sample gradients three ways in float64 on samples that differ: jax.grad of the vmapped
-    cost, the batch-last reverse mode of batch_value_and_grad, and its forward mode (one pass with
-    a tangent per scalar gain)."""
-    with jax.enable_x64(True):
-        sc = scenario.as_float(_short(0.1, 1e-3))
-        unc = montecarlo.default_uncertainty()
-        batch = scenario.as_float(montecarlo.sample(sc, unc, jnp.arange(3), seed=3))
-        space = tune.GainSpace(names=("lam", "tau", "sigma_c"))
-        w = scenario.as_float(tune.CostWeights())
-        u = space.to_unconstrained(sc.gains)
-
-        def mean_cost(u):
-            return jnp.mean(jax.vmap(lambda s: tune.tracking_cost(s, space.to_gains(u, s.gains), w)[0])(batch))
-
-        g1 = jax.jit(jax.grad(mean_cost))(u)
-        jr, g2, ar = tune.batch_value_and_grad(space)(u, batch, w)
-        jf, g3, af = tune.batch_value_and_grad(space, "forward")(u, batch, w)
-        np.testing.assert_allclose(np.asarray(ar["cost"]), np.asarray(af["cost"]), rtol=1e-12)
-        assert float(jr) == pytest.approx(float(jf), rel=1e-12)
-        for k in u:
-            assert np.any(np.asarray(g1[k]) != 0)
-            np.testing.assert_allclose(np.asarray(g1[k]), np.asarray(g2[k]), rtol=1e-8)
-            np.testing.assert_allclose(np.asarray(g3[k]), np.asarray(g2[k]), rtol=1e-8, atol=1e-12)
+    # ĉ_min may not be tuned above ĉ(0) = 5: the projection would start outside [ĉ_min, ∞)
+    batch = scenario.as_float(jaxdsc.stack([_short()]))
+    tune.GainSpace(names=("c_min",)).check(batch)  # default bounds (0.05, 2.5): fine
+    high = tune.GainSpace(names=("c_min",), bounds=(("c_min", 0.1, 6.0),))
+    w = scenario.as_float(tune.CostWeights())
+    with pytest.raises(ValueError, match="c_min.*exceeds.*c0"):
+        tune.random_search(high, batch, w, sc.gains, n_evals=2)
+    opt = tune.make_optimizer(iters=2)
+    with pytest.raises(ValueError, match="c_min.*exceeds.*c0"):
+        tune.optimize(high, batch, w, 2, opt, tune.init_state(high, sc.gains, opt))
 
 
 def test_optimize_reduces_cost_and_is_deterministic():

@@ -173,5 +173,28 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
     for opt in ("--preset", "--iters", "--batch", "--horizon", "--dt", "--eval-horizon", "--eval-dt", "--eval-batch",
                 "--seed", "--w-track", "--w-late", "--w-effort", "--w-chatter", "--w-sat", "--w-peak", "--v-limit",
                 "--v-soft", "--tune", "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet",
-                "--schedule-iters"):
+                "--schedule-iters", "--init"):
         assert opt in text, opt
+
+
+def test_init_fine_tunes_from_an_earlier_run(full_run: Path, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """--init starts from an earlier run's tuned gains; 'paper' stays the preset's, 'start' is added."""
+    out = tmp_path / "fine"
+    assert cli.main([*TINY, "--iters", "2", "--init", str(full_run), "--out", str(out)]) == 0
+    full, d = _json(full_run / "gains.json"), _json(out / "gains.json")
+    assert d["start"] == full["tuned"] and d["paper"] == full["paper"]
+    assert d["settings"]["init"] == full["tuned"]
+    first = _log(out / "log.jsonl")[0]
+    for k in TUNED:  # the first iterate is the earlier run's result (through the logit map, in float32)
+        assert first["gains"][k] == pytest.approx(full["tuned"][k], rel=1e-5)
+    for data in ("train", "heldout"):  # same plants (same seeds): the earlier run's numbers, up to float32 rounding of
+        # other programs (large for the paper's chaotic start-up: its J is ~1e5)
+        assert d["costs"][data]["paper"]["cost"] == pytest.approx(full["costs"][data]["paper"]["cost"], rel=1e-3)
+        assert d["costs"][data]["start"]["cost"] == pytest.approx(full["costs"][data]["tuned"]["cost"], rel=1e-4)
+    assert first["cost"] == pytest.approx(full["costs"]["train"]["tuned"]["cost"], rel=1e-4)
+    # the starting gains define the iterates: resuming without (or with other) --init is refused
+    assert cli.main([*TINY, "--iters", "2", "--resume", "--out", str(out)]) == 2
+    assert "init" in capsys.readouterr().err
+    assert cli.main([*TINY, "--init", str(tmp_path / "missing"), "--out", str(tmp_path / "y")]) == 2
+    assert "--init" in capsys.readouterr().err

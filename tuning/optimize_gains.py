@@ -8,8 +8,9 @@ Pipeline
 1. Training batch: ``montecarlo.sample(preset, default_uncertainty(), arange(batch), seed)`` at
    the training step/horizon (``--dt``, ``--horizon``).
 2. ``tune.optimize`` (Adam + clipping + warmup-cosine schedule + early stopping) from the
-   preset's (paper) gains; after every iteration the state is checkpointed and the log is
-   rewritten (both atomically), so ``--resume`` continues exactly where the run stopped.
+   preset's (paper) gains, or from an earlier run's tuned gains (``--init``); after every
+   iteration the state is checkpointed and the log is rewritten (both atomically), so
+   ``--resume`` continues exactly where the run stopped.
 3. Evaluation of the paper gains and the tuned gains (the best iterate) on the training batch
    and on a held-out batch (``--eval-batch`` plants drawn with seed + 1000, at the evaluation
    step/horizon), optionally against ``tune.random_search`` with the same number of batch-cost
@@ -64,7 +65,7 @@ RECORD = ("t", "z1", "v", "valid")
 
 # Settings that define the sequence of iterates: a resumed run must match them exactly.
 TRAIN_KEYS = ("preset", "batch", "horizon", "dt", "seed", "weights", "tune", "lr", "mode", "objective", "patience",
-              "schedule_iters", "clip", "heldout_seed_offset")
+              "schedule_iters", "clip", "heldout_seed_offset", "init")
 
 # CLI option -> CostWeights field
 WEIGHT_OPTIONS = {"w_track": "track", "w_late": "late", "w_effort": "effort", "w_chatter": "chatter",
@@ -171,6 +172,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gradient of mean log J (robust when one plant's J dwarfs the others') or of mean J")
     o.add_argument("--patience", type=_positive_int, default=20, metavar="N",
                    help="early stop after N iterations without a 0.1%% improvement of the best batch cost")
+    o.add_argument("--init", type=Path, default=None, metavar="GAINS_JSON",
+                   help="start from the tuned gains of an earlier run (its gains.json, or the folder holding it) "
+                        "instead of the paper's: fine-tuning, e.g. of --tune c_min on a larger batch of short "
+                        "start-up runs.  The random-search baseline starts there too; 'paper' stays the preset's "
+                        "gains and 'start' is added to the tables")
     o.add_argument("--baseline", action="store_true",
                    help="also run tune.random_search with as many batch-cost evaluations as gradient iterations "
                         "were run (simulation counts of both are recorded)")
@@ -385,6 +391,15 @@ def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
     return out
 
 
+def _with_gains(batch: Any, gains: Any) -> Any:
+    """``batch`` with every sample's gains replaced by ``gains``."""
+    import jax
+    import jax.numpy as jnp
+
+    n = batch.x0.shape[0]
+    return batch.replace(gains=jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), gains))
+
+
 def nominal_rollout(sc: Any, gains: Any, weights: Any) -> Any:
     import jax
 
@@ -502,7 +517,18 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
         "heldout_seed_offset": HELDOUT_SEED_OFFSET,
         # only when used, so checkpoints written before the option existed stay resumable
         **({"noise": args.noise, "noise_dt": args.noise_dt} if args.noise > 0 else {}),
+        **({"init": _init_gains_dict(args.init)} if args.init is not None else {}),
     }
+
+
+def _init_gains_dict(path: Path) -> dict[str, Any]:
+    """The 'tuned' gains of an earlier run's gains.json (``path`` or ``path``/gains.json)."""
+    f = path / GAINS_JSON if path.is_dir() else path
+    try:
+        d = json.loads(f.read_text())
+        return dict(d["tuned"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SettingsError(f"--init {path}: cannot read the tuned gains of a gains.json ({e})") from e
 
 
 def _scenario(name: str, dt: float, t_final: float, what: str, noise: float = 0.0, noise_dt: float = 1e-3,
@@ -574,7 +600,14 @@ def run(args: argparse.Namespace) -> int:
     space = tune.GainSpace(names=tuple(settings["tune"]))
     weights = tune.CostWeights(**settings["weights"])
     train_sc = _scenario(args.preset, args.dt, args.horizon, "training scenario", args.noise, args.noise_dt, args.seed)
-    base_gains = train_sc.gains
+    paper_gains = train_sc.gains
+    base_gains = paper_gains  # where the optimisation (and the baseline) starts
+    if "init" in settings:
+        try:
+            base_gains = tune.gains_from_dict(settings["init"], paper_gains)
+        except ValueError as e:
+            raise SettingsError(f"--init: {e}") from e
+        train_sc = train_sc.replace(gains=base_gains)
     try:
         u0 = space.to_unconstrained(base_gains)
     except ValueError as e:
@@ -651,15 +684,16 @@ def run(args: argparse.Namespace) -> int:
     best_iter = int(np.argmin(costs))
     tuned_u = state.best_u
     tuned_gains = space.to_gains(tuned_u, base_gains)
+    start = "starting" if "init" in settings else "paper"
     say(f"optimisation done: {n_iter} iterations (stopped by {stopped}); best training cost "
-        f"{state.best_cost:.6g} at iteration {best_iter} (paper gains: {costs[0]:.6g})")
+        f"{state.best_cost:.6g} at iteration {best_iter} ({start} gains: {costs[0]:.6g})")
     if best_iter == 0:
-        say("  no iterate beat the paper gains on the training batch: the 'tuned' gains are the paper's")
+        say(f"  no iterate beat the {start} gains on the training batch: the 'tuned' gains are the {start} gains")
 
     # ---- baseline ---------------------------------------------------------------------------
     baseline = None
     t0 = time.perf_counter()
-    paper_train = evaluate(space, u0, train, weights)  # also compiles the batch cost before timing the baseline
+    start_train = evaluate(space, u0, train, weights)  # also compiles the batch cost before timing the baseline
     eval_wall_paper = time.perf_counter() - t0
     t0 = time.perf_counter()
     if args.baseline:
@@ -674,15 +708,27 @@ def run(args: argparse.Namespace) -> int:
         f"(seed {args.seed + HELDOUT_SEED_OFFSET}, horizon {args.eval_horizon:g} s, dt {args.eval_dt:g} s) ...")
     eval_sc = _scenario(args.preset, args.eval_dt, args.eval_horizon, "evaluation scenario", args.noise, args.noise_dt,
                         args.seed + HELDOUT_SEED_OFFSET)
-    heldout = _sample(eval_sc, args.eval_batch, args.seed + HELDOUT_SEED_OFFSET, "held-out batch")
-    designs = {"paper": u0, "tuned": tuned_u}
+    heldout = _sample(eval_sc.replace(gains=base_gains), args.eval_batch, args.seed + HELDOUT_SEED_OFFSET,
+                      "held-out batch")
+    # each design: (u, the gains its untuned fields come from); with --init the paper's gains are
+    # evaluated on batches carrying the paper's gains, the others on batches carrying the start's
+    designs: dict[str, Any] = {"paper": u0}
+    if "init" in settings:
+        designs["start"] = u0
+        designs["paper"] = None  # the paper's gains as they are: an empty gain space on paper-gain batches
+    designs["tuned"] = tuned_u
     if baseline is not None:
         designs["baseline"] = baseline["u"]
     results: dict[str, dict[str, Any]] = {"train": {}, "heldout": {}}
     for label, u in designs.items():
-        results["train"][label] = paper_train if label == "paper" else evaluate(space, u, train, weights)
+        if u is None:
+            none = tune.GainSpace(names=())
+            results["train"][label] = evaluate(none, {}, _with_gains(train, paper_gains), weights)
+            results["heldout"][label] = evaluate(none, {}, _with_gains(heldout, paper_gains), weights)
+            continue
+        results["train"][label] = start_train if u is u0 else evaluate(space, u, train, weights)
         results["heldout"][label] = evaluate(space, u, heldout, weights)
-    gains_of = {"paper": base_gains, "tuned": tuned_gains}
+    gains_of = {"paper": paper_gains, **({"start": base_gains} if "init" in settings else {}), "tuned": tuned_gains}
     if baseline is not None:
         gains_of["baseline"] = baseline["gains"]
     nominal_runs = {label: nominal_rollout(eval_sc, g, weights) for label, g in gains_of.items()}
@@ -744,7 +790,8 @@ def run(args: argparse.Namespace) -> int:
         "preset": args.preset,
         "tuned_names": list(space.names),
         "tuned": tune.gains_to_dict(tuned_gains),
-        "paper": tune.gains_to_dict(base_gains),
+        "paper": tune.gains_to_dict(paper_gains),
+        **({"start": tune.gains_to_dict(base_gains), "init": str(args.init)} if "init" in settings else {}),
         "baseline": tune.gains_to_dict(baseline["gains"]) if baseline is not None else None,
         "optimisation": {
             "iterations": n_iter, "stopped_by": stopped, "best_iter": best_iter,

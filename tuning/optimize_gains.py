@@ -710,8 +710,9 @@ def run(args: argparse.Namespace) -> int:
                         args.seed + HELDOUT_SEED_OFFSET)
     heldout = _sample(eval_sc.replace(gains=base_gains), args.eval_batch, args.seed + HELDOUT_SEED_OFFSET,
                       "held-out batch")
-    # each design: (u, the gains its untuned fields come from); with --init the paper's gains are
-    # evaluated on batches carrying the paper's gains, the others on batches carrying the start's
+    # each design's u in the gain space; the batches carry the starting gains (the untuned fields).
+    # With --init the paper's gains differ from them in untuned fields too: None = evaluate the
+    # paper's gains as they are, on batches carrying them
     designs: dict[str, Any] = {"paper": u0}
     if "init" in settings:
         designs["start"] = u0

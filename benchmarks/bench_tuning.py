@@ -49,7 +49,7 @@ def main() -> None:
     @jax.jit
     def evaluate(batch: jaxdsc.Scenario, g: jaxdsc.Gains) -> tuple:
         # one batch-last scan (same numbers as vmapping tune.tracking_cost)
-        gb = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch.x0.shape[0],) + jnp.shape(x)), g)
+        gb = scenario.broadcast(g, batch.x0.shape[0])
         return tune.batch_tracking_cost(batch, gb, w, checkpoint=False)
 
     rows, res = [], {}

@@ -364,6 +364,12 @@ def stack(scenarios: list[Scenario]) -> Scenario:
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *scenarios)
 
 
+def broadcast(tree: Any, n: int) -> Any:
+    """Every leaf of ``tree`` repeated along a new leading axis of length ``n`` (a broadcast view:
+    e.g. one set of gains for every sample of a batch)."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), tree)
+
+
 def batch_shape(sc: Scenario) -> tuple[int, ...]:
     """Leading batch shape of a (possibly stacked) scenario, read off x0."""
     return tuple(np.shape(sc.x0)[:-1])

@@ -26,7 +26,7 @@ import optax
 from . import sim
 from ._pytree import pytree_dataclass
 from .controller import Gains
-from .scenario import Scenario, SimConfig, as_float
+from .scenario import Scenario, SimConfig, as_float, broadcast
 
 Array = jax.Array
 
@@ -257,7 +257,7 @@ def batch_value_and_grad(
         if mode == "reverse":
             # batch-last scan; each sample gets its own copy of u, so d(sum J)/d(u_b) = dJ_b/du
             nb = batch.x0.shape[0]
-            ub = jax.tree.map(lambda x: jnp.broadcast_to(x, (nb,) + jnp.shape(x)), u)
+            ub = broadcast(u, nb)
 
             def total(ub: dict[str, Array]) -> tuple[Array, tuple[Array, dict]]:
                 g = jax.vmap(space.to_gains)(ub, batch.gains)

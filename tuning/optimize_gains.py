@@ -393,11 +393,9 @@ def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
 
 def _with_gains(batch: Any, gains: Any) -> Any:
     """``batch`` with every sample's gains replaced by ``gains``."""
-    import jax
-    import jax.numpy as jnp
+    from jaxdsc.scenario import broadcast
 
-    n = batch.x0.shape[0]
-    return batch.replace(gains=jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), gains))
+    return batch.replace(gains=broadcast(gains, batch.x0.shape[0]))
 
 
 def nominal_rollout(sc: Any, gains: Any, weights: Any) -> Any:

@@ -44,15 +44,17 @@ def _parse(cfg: str) -> tuple[int, float, int | None]:
 
 
 def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: bool, scheme: str = "tape",
-          chunk: int = 500) -> dict:
+          chunk: int = 500, offset: int = 0, part_of: int | None = None) -> dict:
+    """One measurement on the samples offset, ..., offset + b - 1 (a part of a larger batch when offset > 0)."""
     import jax.numpy as jnp
-    from _results import peak_rss_mb, timed  # noqa: I001
+    from _results import cpu_model, peak_rss_mb, timed  # noqa: I001
 
     import jaxdsc
     from jaxdsc import montecarlo, scenario, tune
 
     sc = scenario.as_float(jaxdsc.presets.yue2017(t_final=horizon))
-    batch = scenario.as_float(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(b), 0))
+    batch = scenario.as_float(montecarlo.sample(sc, montecarlo.default_uncertainty(),
+                                                     jnp.arange(offset, offset + b), 0))
     space = tune.GainSpace(names=GRAD_NAMES)
     u = space.to_unconstrained(sc.gains)
     w = scenario.as_float(tune.CostWeights())
@@ -82,15 +84,19 @@ def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: b
             out["wall_s"] = timed(comp, u, batch, w, reps=2)
         out["peak_rss_mb"] = peak_rss_mb()
     out["date"] = time.strftime("%Y-%m-%d")
+    out["offset"] = offset
+    out["cpu"] = cpu_model()
+    if part_of is not None:
+        out["part_of"] = part_of
     with open(RUNS, "a") as f:
         f.write(json.dumps(out) + "\n")
     return out
 
 
 def spawn(what: str, b: int, horizon: float, mb: int | None, levels: int, run: bool, scheme: str = "tape",
-          chunk: int = 500) -> dict:
+          chunk: int = 500, offset: int = 0, part_of: int | None = None) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child",
-           json.dumps([what, b, horizon, mb, levels, run, scheme, chunk])]
+           json.dumps([what, b, horizon, mb, levels, run, scheme, chunk, offset, part_of])]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE)
     if proc.returncode != 0:
         raise RuntimeError(f"child {what} B={b} failed:\n{proc.stderr[-3000:]}")
@@ -127,54 +133,124 @@ def main() -> None:
             if "reverse" in whats:
                 spawn("reverse", b, h, mb, args.levels, True, args.scheme, args.chunk)
             if "jvp" in whats and b <= args.forward_mode_max_b:
-                spawn("jvp", b, h, None, args.levels, True)
+                if mb is None or mb >= b:
+                    spawn("jvp", b, h, None, args.levels, True)
+                else:
+                    _jvp_parts(b, h, mb, args.levels)
         for cfg in filter(None, args.predict.split(",")):
             b, h, mb = _parse(cfg)
             spawn("reverse", b, h, mb, args.levels, False, args.scheme, args.chunk)
     render()
 
 
+def _rows() -> list[dict]:
+    return [json.loads(line) for line in RUNS.read_text().splitlines() if line.strip()] if RUNS.exists() else []
+
+
+def _jvp_parts(b: int, horizon: float, mb: int, levels: int) -> None:
+    """Forward-mode gradient of B = b samples as b / mb parts of mb samples, each in its own process.
+
+    Forward mode has no cross-sample coupling, so a micro-batched run is the sum of its parts; a part
+    already in grad_runs.jsonl from this CPU model is not rerun, so an interrupted run resumes (the
+    B = mb row of the same horizon is part 0)."""
+    from _results import cpu_model  # noqa: I001
+
+    if b % mb:
+        raise SystemExit(f"forward-mode micro-batch {mb} must divide B = {b}")
+    done = {r.get("offset", 0) for r in _rows() if r["what"] == "jvp" and r["b"] == mb and r["horizon"] == horizon
+            and r.get("cpu") == cpu_model() and "wall_s" in r}
+    for off in range(0, b, mb):
+        if off in done:
+            print(f"part at offset {off} already measured on this CPU", flush=True)
+        else:
+            spawn("jvp", mb, horizon, None, levels, True, offset=off, part_of=b)
+
+
+def _jvp_aggregates(runs: list[dict]) -> tuple[list[dict], list[str]]:
+    """Rows for the micro-batched forward-mode runs whose parts are all measured on one CPU model
+    (wall time: the sum of the parts; compile: their mean; memory: their maximum), and a note for
+    each one still incomplete."""
+    by: dict[tuple, dict[int, dict]] = {}
+    for r in runs:  # later lines win
+        if r["what"] == "jvp" and "wall_s" in r and r.get("cpu"):
+            by.setdefault((r["b"], r["horizon"], r["cpu"]), {})[r.get("offset", 0)] = r
+    targets = sorted({(r["part_of"], r["b"], r["horizon"], r["cpu"]) for r in runs if r.get("part_of")})
+    rows, notes = [], []
+    for b, mb, horizon, cpu in targets:
+        got = by.get((mb, horizon, cpu), {})
+        ps = [got[o] for o in range(0, b, mb) if o in got]
+        if len(ps) == b // mb:
+            rows.append({"what": "jvp", "b": b, "horizon": horizon, "mb": mb, "parts": len(ps), "cpu": cpu,
+                         "levels": ps[0]["levels"], "compile_s": sum(p["compile_s"] for p in ps) / len(ps),
+                         "wall_s": sum(p["wall_s"] for p in ps), "temp_gb": max(p["temp_gb"] for p in ps),
+                         "peak_rss_mb": max(p["peak_rss_mb"] for p in ps), "date": max(p["date"] for p in ps),
+                         "steps": ps[0]["steps"]})
+        else:
+            notes.append(f"Forward-mode gradient, B = {b} over {horizon:g} s in parts of {mb} ({cpu}): "
+                         f"{len(ps)} of {b // mb} parts measured ({sum(p['wall_s'] for p in ps):.0f} s so far); "
+                         f"`--configs {b}:{horizon:g}:{mb} --what jvp --forward-mode-max-b {b}` resumes it.")
+    return rows, notes
+
+
 def _key(r: dict) -> tuple:
     scheme = r.get("scheme", "nested")  # rows before the tape scheme were nested checkpointing
     detail = (r["levels"], 0) if scheme == "nested" else (0, r.get("chunk", 0))
     return (r["b"], r["horizon"], {"forward": 0, "reverse": 1, "jacfwd": 2, "jvp": 3}[r["what"]], r["mb"] or 0,
-            scheme, *detail, "wall_s" in r)  # a compile-only prediction does not replace a timed run
+            scheme, *detail, r.get("offset", 0), "wall_s" in r)  # a compile-only prediction does not replace a timed run
 
 
 def _how(r: dict) -> str:
-    """How a reverse-mode row checkpointed time."""
+    """How a gradient row was computed."""
+    if r["what"] == "jacfwd":
+        return "vmap(jacfwd), batch-first (superseded)"
+    if r["what"] == "jvp":
+        return "sim.simulate_batch_jvp, 10 tangents" + (
+            f", micro-batch {r['mb']} ({r['parts']} processes, wall = sum)" if r.get("parts") else "")
     how = (f"nested checkpoints, levels {r['levels']}" if r.get("scheme", "nested") == "nested"
            else f"tape, chunk {r['chunk']}")
     return how + (f", micro-batch {r['mb']}" if r["mb"] else "")
 
 
+# CPU models of the rows written before the child recorded its own (from the sections' headers)
+LEGACY_CPU = {"2026-12-14": "AMD EPYC", "2026-12-16": "Intel(R) Xeon(R) Processor @ 2.00GHz"}
+
+
+def _cpu(r: dict) -> str:
+    return r.get("cpu") or LEGACY_CPU.get(r.get("date", ""), "?")
+
+
+def _short_cpu(cpu: str) -> str:
+    return cpu.replace("(R)", "").replace(" Processor", "").replace("  ", " ")
+
+
+def _forward_for(r: dict, fwd: list[dict]) -> dict | None:
+    """The forward pass a gradient row is divided by: same B, horizon and CPU model, the latest."""
+    same = [f for f in fwd if f["b"] == r["b"] and f["horizon"] == r["horizon"] and _cpu(f) == _cpu(r)]
+    return same[-1] if same else None
+
+
 def render() -> None:
     from _results import machine, write_section  # noqa: I001
 
+    every = _rows()
     latest: dict[tuple, dict] = {}
-    fwd: dict[tuple, dict] = {}  # forward passes by (B, horizon, date): ratios only within one day's machine
-    for line in RUNS.read_text().splitlines():
-        if line.strip():
-            r = json.loads(line)
-            latest[_key(r)] = r
-            if r["what"] == "forward" and "wall_s" in r:
-                fwd[(r["b"], r["horizon"], r.get("date"))] = r
-    runs = [r for r in latest.values() if "wall_s" in r]
+    for r in every:
+        latest[_key(r)] = r
+    fwd = [r for r in every if r["what"] == "forward" and "wall_s" in r]
+    agg, notes = _jvp_aggregates(every)
+    runs = [r for r in latest.values() if "wall_s" in r and r["what"] != "forward" and not r.get("offset")] + agg
     preds = [r for r in latest.values() if "wall_s" not in r and r["what"] == "reverse"]
-    runs += [r for r in fwd.values() if r not in runs and any(
-        q["b"] == r["b"] and q["horizon"] == r["horizon"] and q.get("date") == r.get("date") and q["what"] != "forward"
-        for q in runs)]  # an older forward row stays while a gradient row of its day refers to it
+    used = {id(f) for f in (_forward_for(r, fwd) for r in runs) if f is not None}
+    runs += [f for f in fwd if id(f) in used]  # the forward passes the ratios refer to
     rows = []
-    for r in sorted(runs, key=lambda r: (_key(r), r.get("date", ""))):
-        f = fwd.get((r["b"], r["horizon"], r.get("date")))
-        ratio = f"{r['wall_s'] / f['wall_s']:.1f}" if f else "–"
-        how = {"forward": "–", "jacfwd": "vmap(jacfwd), batch-first (superseded)",
-               "jvp": "sim.simulate_batch_jvp, 10 tangents",
-               "reverse": _how(r)}[r["what"]]
+    for r in sorted(runs, key=lambda r: (_key(r), r.get("date", ""), _cpu(r))):
+        f = _forward_for(r, fwd) if r["what"] != "forward" else None
+        ratio = "1.0" if r["what"] == "forward" else (f"{r['wall_s'] / f['wall_s']:.1f}" if f else "–")
+        how = "–" if r["what"] == "forward" else _how(r)
         what = {"forward": "forward cost", "reverse": "reverse-mode gradient", "jacfwd": "forward-mode gradient",
                 "jvp": "forward-mode gradient"}[r["what"]]
         rows.append(f"| {r['b']} | {r['horizon']:g} | {what} | {how} | {r['compile_s']:.1f} | {r['wall_s']:.2f} | {ratio} | "
-                    f"{r['temp_gb']:.3f} | {r['peak_rss_mb']:.0f} | {r.get('date', '')} |")
+                    f"{r['temp_gb']:.3f} | {r['peak_rss_mb']:.0f} | {r.get('date', '')} | {_short_cpu(_cpu(r))} |")
     body = [
         "## Gradient cost (`benchmarks/bench_grad.py`)",
         "",
@@ -184,14 +260,19 @@ def render() -> None:
         f"(`montecarlo.default_uncertainty()`), default step 2.5e-4 s; gradient w.r.t. {len(GRAD_NAMES)} "
         f"gain groups ({', '.join(GRAD_NAMES)}; 10 scalars). Each row is a fresh process: wall time of one "
         "call after compilation (best of 2 when short), XLA temp allocation, and the process's peak RSS (which "
-        "includes the compiler's own memory). \"× forward\" divides by the forward pass timed on the same day "
-        "(rows dated 2026-12-14 ran on an AMD EPYC, later ones on an Intel Xeon @ 2.00GHz, both 2 cores). "
-        "Raw data: `benchmarks/grad_runs.jsonl`.",
+        "includes the compiler's own memory). \"× forward\" divides by the latest forward pass of the same B "
+        "and horizon on the same CPU model (all 2-core machines; \"Intel Xeon\" without a clock in its model name "
+        "ran at 2.6 GHz). A micro-batched forward-mode row is the sum of its parts, each run in its own process "
+        "(forward mode couples no samples, so the parts are the batch; an interrupted run resumes at the first "
+        "missing part). Raw data: `benchmarks/grad_runs.jsonl`.",
         "",
-        "| B | horizon (s) | what | how | compile (s) | wall (s) | × forward | XLA temp (GB) | peak RSS (MB) | date |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| B | horizon (s) | what | how | compile (s) | wall (s) | × forward | XLA temp (GB) | peak RSS (MB) | date "
+        "| CPU |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]
+    if notes:
+        body += [""] + notes
     if preds:
         body += ["", "Predicted reverse-mode temporary memory (compile only, `memory_analysis()`):", "",
                  "| B | horizon (s) | steps | how | XLA temp (GB) |", "|---|---|---|---|---|"]

@@ -13,6 +13,12 @@ predictions (no run) for the configurations given there.
     python benchmarks/bench_grad.py --configs 1:50,256:50,1024:50:128 --forward-mode-max-b 1 \\
         --predict 1024:50,1024:50:128,1024:50:64
     python benchmarks/bench_grad.py --configs 256:50 --what jvp --forward-mode-max-b 256
+    python benchmarks/bench_grad.py --configs 1024:50:256 --what forward,jvp --forward-mode-max-b 1024
+
+The last one times forward mode at B = 1024 as four parts of 256 samples, each in its own process (about 30 min
+each on 2 cores): forward mode couples no samples, so the parts are the batch (the same work as
+``tune.batch_value_and_grad(space, "forward", micro_batch=256)``), the row's wall time is their sum, and rerunning
+the command after an interruption runs only the parts not yet in ``grad_runs.jsonl`` for this CPU model.
 
 Timings are one run after compilation (the long ones take minutes; short ones: best of 2).
 Every measurement is appended to ``benchmarks/grad_runs.jsonl``; the RESULTS.md section is rendered

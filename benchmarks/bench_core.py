@@ -14,7 +14,6 @@ import argparse
 import time
 
 import jax
-import jax.numpy as jnp
 from _results import machine, timed, write_section  # noqa: I001
 
 import jaxdsc
@@ -43,7 +42,7 @@ def main() -> None:
     thr = []
     def measure(b: int, sc_h: scenario.Scenario) -> tuple[float, float]:
         # B copies of the nominal loop (broadcast: jaxdsc.stack of 16,384 scenarios is slow Python)
-        batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), sc_h) if b > 1 else sc_h
+        batch = scenario.broadcast(sc_h, b) if b > 1 else sc_h
         fn = jax.jit(lambda s: sim.simulate_batch(s, ()).integrals.iz1) if b > 1 else jax.jit(
             lambda s: sim.simulate(s, ()).integrals.iz1)
         t0 = time.perf_counter()

@@ -163,8 +163,7 @@ def _jvp_parts(b: int, horizon: float, mb: int, levels: int) -> None:
 
     if b % mb:
         raise SystemExit(f"forward-mode micro-batch {mb} must divide B = {b}")
-    done = {r.get("offset", 0) for r in _rows() if r["what"] == "jvp" and r["b"] == mb and r["horizon"] == horizon
-            and r.get("cpu") == cpu_model() and "wall_s" in r}
+    done = _jvp_parts_by_offset(_rows()).get((mb, horizon, cpu_model()), {})
     for off in range(0, b, mb):
         if off in done:
             print(f"part at offset {off} already measured on this CPU", flush=True)
@@ -172,14 +171,20 @@ def _jvp_parts(b: int, horizon: float, mb: int, levels: int) -> None:
             spawn("jvp", mb, horizon, None, levels, True, offset=off, part_of=b)
 
 
+def _jvp_parts_by_offset(runs: list[dict]) -> dict[tuple, dict[int, dict]]:
+    """Timed forward-mode rows that record their CPU, as {(B, horizon, cpu): {offset: row}} (later lines win)."""
+    by: dict[tuple, dict[int, dict]] = {}
+    for r in runs:
+        if r["what"] == "jvp" and "wall_s" in r and r.get("cpu"):
+            by.setdefault((r["b"], r["horizon"], r["cpu"]), {})[r.get("offset", 0)] = r
+    return by
+
+
 def _jvp_aggregates(runs: list[dict]) -> tuple[list[dict], list[str]]:
     """Rows for the micro-batched forward-mode runs whose parts are all measured on one CPU model
     (wall time: the sum of the parts; compile: their mean; memory: their maximum), and a note for
     each one still incomplete."""
-    by: dict[tuple, dict[int, dict]] = {}
-    for r in runs:  # later lines win
-        if r["what"] == "jvp" and "wall_s" in r and r.get("cpu"):
-            by.setdefault((r["b"], r["horizon"], r["cpu"]), {})[r.get("offset", 0)] = r
+    by = _jvp_parts_by_offset(runs)
     targets = sorted({(r["part_of"], r["b"], r["horizon"], r["cpu"]) for r in runs if r.get("part_of")})
     rows, notes = [], []
     for b, mb, horizon, cpu in targets:

@@ -36,7 +36,7 @@ TARGET_S = 100.0  # ... in about 100 s
 def step_cost(b: int) -> dict[str, float]:
     """XLA cost analysis of one batch-last step at batch b, per trajectory."""
     sc = scenario.as_float(jaxdsc.presets.yue2017(t_final=1.0))
-    batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), sc)
+    batch = scenario.broadcast(sc, b)
     a = jax.vmap(controller.c_law_gain)(batch.gains)
     bl = sim.to_batch_last(batch)
     s0 = sim.init_state(bl)
@@ -49,7 +49,7 @@ def step_cost(b: int) -> dict[str, float]:
 
 def scan_rate(b: int, horizon: float = 1.0) -> float:
     sc = scenario.as_float(jaxdsc.presets.yue2017(t_final=horizon))
-    batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), sc)
+    batch = scenario.broadcast(sc, b)
     fn = jax.jit(lambda s: sim.simulate_batch(s, ()).integrals.iz1).lower(batch).compile()
     return b * sc.config.steps / timed(fn, batch, reps=2)
 

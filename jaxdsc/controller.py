@@ -38,6 +38,14 @@ class Gains:
     P:           (n,n)  observer LMI solution of (17); the ĉ law uses its spectral norm.
     K:           (n,)   observer gains k_i of (15).
     c_min:       ()     lower bound of the ĉ projection (S-8) (> 0).
+
+    Optional design parameters (None: not part of the design, the scenario's values are used):
+
+    rules:       :class:`~jaxdsc.fuzzy.RuleParams`, a traced rule base per approximator and input
+                 (None: the scenario's static rule base, S-4).
+    theta0:      (n, Q) θ̂_i(0) as a design choice (None: the scenario's ``init.theta0``).
+
+    ``gamma`` and ``sigma_theta`` may also be (n, Q): one adaptation gain / leakage per rule in (61).
     """
 
     lam: Array
@@ -55,6 +63,8 @@ class Gains:
     P: Array
     K: Array
     c_min: Array
+    rules: fuzzy.RuleParams | None = None
+    theta0: Array | None = None
 
 
 @pytree_dataclass
@@ -115,10 +125,17 @@ def control(
     n = cs.x_hat.shape[0]
     xh = cs.x_hat
     e1 = y - xh[0]  # output estimation error y - x̂_1
-    psi = [fuzzy.basis_lead(xh[: i + 1], rules) for i in range(n)]  # ψ_i(x̂̄_i)
+    tr = gains.rules
+
+    def basis(x: Array, a: int) -> Array:  # eq. (5): the static rule base, or the traced one of gains
+        if tr is None:
+            return fuzzy.basis_lead(x, rules)
+        return fuzzy.basis_lead_params(x, tr.centres[a], tr.widths[a])
+
+    psi = [basis(xh[: i + 1], i) for i in range(n)]  # ψ_i(x̂̄_i)
     theta_psi = jnp.stack([sum0(cs.theta[i] * psi[i]) for i in range(n)])
     z1 = y - yr
-    psiz = fuzzy.basis_lead(jnp.stack([z1, y]), rules)  # ψ_Z(Z_1), Z_1 = [z_1, y] (A19)
+    psiz = basis(jnp.stack([z1, y]), n)  # ψ_Z(Z_1), Z_1 = [z_1, y] (A19)
     psiz_sq = sum0(psiz * psiz)
     # eq. (54): α_{1,d}
     a_d = (
@@ -188,10 +205,14 @@ def derivatives(
     z = aux.z
     z1 = z[0]
     th = jnp.tanh(z / gains.kappa)
+
+    def per_rule(g: Array) -> Array:  # (n, *batch) -> (n, 1, *batch); per-rule (n, Q, *batch) as is
+        return g if g.ndim == cs.theta.ndim else g[:, None]
+
     return ControllerState(
         x_hat=observer.derivatives(cs.x_hat, y, aux.theta_psi, gains.K, cs.c_hat, v),  # (15)
         alpha=aux.alpha_dot,  # (50)
-        theta=gains.gamma[:, None] * z[:, None] * aux.psi - gains.sigma_theta[:, None] * cs.theta,  # (61)
+        theta=per_rule(gains.gamma) * z[:, None] * aux.psi - per_rule(gains.sigma_theta) * cs.theta,  # (61)
         beta=aux.psiz_sq * z1 * z1 - gains.sigma_beta * cs.beta,  # (60), A16
         eps=z1 * th[0] - gains.sigma_eps * cs.eps,  # (60)
         omega=z[1:] * th[1:] - gains.sigma_omega * cs.omega,  # (61), A17

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._ops import softmax0, sum0
+from ._pytree import pytree_dataclass
 
 Array = jax.Array
 
@@ -111,6 +112,54 @@ def basis_lead(x: Array, rules: FuzzyRules) -> Array:
     if np.any(quad != 0.0):
         out = out + sum0(x * x)[None] * jnp.asarray(quad, dtype).reshape((-1,) + tail)
     return softmax0(out)
+
+
+def input_dims(n: int) -> tuple[int, ...]:
+    """Input dimension of each fuzzy approximator of the order-``n`` controller, in the order of
+    :class:`RuleParams`: ψ_1(x̂_1), ..., ψ_n(x̂_1..x̂_n), then ψ_Z(z_1, y) of (A19)."""
+    return tuple(range(1, n + 1)) + (2,)
+
+
+@pytree_dataclass
+class RuleParams:
+    """A *traced* rule base (tunable, vmappable): every input of every approximator may have its
+    own Q centres and widths.
+
+    centres, widths: tuples of n + 1 arrays, entry a of shape (d_a, Q) (batch axes after them),
+    d = :func:`input_dims` (ψ_1..ψ_n, ψ_Z).  Membership of rule l on input j of approximator a:
+    exp(-(x_j - centres[a][j, l])² / (2 widths[a][j, l]²)), widths > 0.  Set as
+    :attr:`jaxdsc.controller.Gains.rules`; None there means the scenario's static
+    :class:`FuzzyRules`, shared by every input (S-4).
+    """
+
+    centres: tuple
+    widths: tuple
+
+    @staticmethod
+    def from_rules(rules: FuzzyRules, n: int, dtype: object = None) -> RuleParams:
+        """The static rule base as a traced one (the same sets on every input of every approximator)."""
+        dtype = dtype or jnp.result_type(float)
+        c = jnp.asarray(rules.centres, dtype)
+        s = jnp.asarray(rules.widths, dtype)
+        dims = input_dims(n)
+        return RuleParams(centres=tuple(jnp.broadcast_to(c, (d, c.size)) for d in dims),
+                          widths=tuple(jnp.broadcast_to(s, (d, s.size)) for d in dims))
+
+
+def basis_lead_params(x: Array, centres: Array, widths: Array) -> Array:
+    """ψ(x) for per-input traced rules, component axis first: x (d, *batch), centres and widths
+    (d, Q, *batch) -> (Q, *batch).  Eq. (5) with mu_jl(x_j) = exp(-(x_j - a_jl)²/(2 s_jl²)).
+
+    As in :func:`log_weights`, the x_j² term of input j is taken relative to its widest rule, so the
+    quadratic coefficient is <= 0 and the basis stays finite and exact for huge |x| (the common
+    term cancels in the normalisation, so dropping it changes neither ψ nor its derivatives).
+    """
+    x = jnp.clip(x, -_X_CLIP, _X_CLIP)[:, None]  # (d, 1, *batch)
+    s2 = widths * widths
+    inv = 1.0 / s2
+    inv_min = jax.lax.stop_gradient(jnp.min(inv, axis=1, keepdims=True))  # 1 / widest width², per input
+    logw = -0.5 * (inv - inv_min) * x * x + (centres * inv) * x - 0.5 * centres * centres * inv
+    return softmax0(sum0(logw))
 
 
 def basis_reference(x: Array, rules: FuzzyRules) -> Array:

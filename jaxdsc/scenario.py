@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import delay, plants
+from . import delay, fuzzy, plants
 from ._pytree import pytree_dataclass, static_field
 from .controller import Gains
 from .fuzzy import FuzzyRules
@@ -216,9 +216,26 @@ def validate(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
         "sigma_beta": (), "sigma_c": (), "sigma_eps": (), "kappa": (), "ell": (), "varsigma": (),
         "eps": (), "P": (n, n), "K": (n,), "c_min": (),
     }
+    for name in ("gamma", "sigma_theta"):  # one value per approximator, or one per rule (61)
+        if np.shape(getattr(g, name))[len(batch):] == (n, q):
+            shapes[name] = (n, q)
     for name, shape in shapes.items():
         _check_shape(f"gains.{name}", getattr(g, name), shape, batch)
         _check_finite(f"gains.{name}", getattr(g, name))
+    if g.theta0 is not None:
+        _check_shape("gains.theta0", g.theta0, (n, q), batch)
+        _check_finite("gains.theta0", g.theta0)
+    if g.rules is not None:
+        dims = fuzzy.input_dims(n)
+        for part in ("centres", "widths"):
+            arrs = getattr(g.rules, part)
+            if len(arrs) != len(dims):
+                raise ValueError(f"gains.rules.{part} must hold {len(dims)} arrays (ψ_1..ψ_{n}, ψ_Z), got {len(arrs)}")
+            for a, (arr, d) in enumerate(zip(arrs, dims, strict=True)):
+                _check_shape(f"gains.rules.{part}[{a}]", arr, (d, q), batch)
+                _check_finite(f"gains.rules.{part}[{a}]", arr)
+                if part == "widths" and not np.all(_np(arr) > 0):
+                    raise ValueError(f"gains.rules.widths[{a}] must be > 0; allowed range (0, inf)")
     for name in _POSITIVE_GAINS:
         a = _np(getattr(g, name))
         if not np.all(a > 0):

@@ -150,7 +150,7 @@ def _ctrl_init(sc: Scenario, y: Array, t: Array) -> ControllerState:
     cs = ControllerState(
         x_hat=ini.x_hat0,
         alpha=jnp.zeros((sc.n - 1,) + _batch(sc), ini.x_hat0.dtype),
-        theta=ini.theta0,
+        theta=ini.theta0 if sc.gains.theta0 is None else sc.gains.theta0,  # θ̂(0) may be a design parameter
         beta=ini.beta0,
         eps=ini.eps0,
         omega=ini.omega0,

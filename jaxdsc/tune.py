@@ -11,9 +11,12 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import math
+import pickle
+import time
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
@@ -23,10 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import sim
+from . import fuzzy, sim
 from ._pytree import pytree_dataclass
 from .controller import Gains
 from .scenario import Scenario, SimConfig, as_float, broadcast
+from .scenario import validate_config as scenario_validate_config
 
 Array = jax.Array
 
@@ -150,30 +154,100 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "c_min": (0.05, 2.5),
 }
 DEFAULT_TUNED = ("lam", "tau", "gamma", "sigma_theta", "sigma_beta", "sigma_c", "sigma_eps")
+ALL_GAINS = tuple(DEFAULT_BOUNDS)  # every positive gain with tuning bounds (17 scalars for n = 2)
+# design parameters beyond the gains (see GainSpace): the rule base, shared by every input ("rules")
+# or per approximator and input ("rules_input"), and θ̂(0) ("theta0")
+DESIGN_EXTRAS = ("rules", "rules_input", "theta0")
+RULE_WIDTH_BOUNDS = (0.05, 20.0)  # the widths of a tuned rule base stay in this range
+
+# The design-space ladder (d = number of tuned scalars on yue2017, n = 2, Q = 7):
+LADDER: dict[str, dict[str, Any]] = {
+    "d10": {"names": DEFAULT_TUNED},  # the default: 7 gain groups
+    "d17": {"names": ALL_GAINS},  # every gain with bounds
+    "d45": {"names": ALL_GAINS + ("rules", "theta0")},  # + one shared rule base (2Q) and θ̂(0) (nQ)
+    # + per-input rules of every approximator (2 Q Σ d_a = 70) and per-rule γ_i, σ̄_i (2 n Q)
+    "d125": {"names": ALL_GAINS + ("rules_input", "theta0"), "per_rule": True},
+}
+
+
+RULE_MIN_SPACING = 1e-3  # tuned centres stay at least this far apart (distinct even in float32)
+
+
+def _ordered(u: Array) -> Array:
+    """Strictly increasing centres along the last axis: c_0 = u_0, c_l = c_{l-1} + δ + softplus(u_l),
+    δ = ``RULE_MIN_SPACING``."""
+    steps = RULE_MIN_SPACING + jax.nn.softplus(u[..., 1:])
+    return jnp.concatenate([u[..., :1], u[..., :1] + jnp.cumsum(steps, axis=-1)], axis=-1)
+
+
+def _ordered_inverse(c: np.ndarray, what: str) -> np.ndarray:
+    d = np.diff(c, axis=-1) - RULE_MIN_SPACING
+    if not np.all(d > 0):
+        raise ValueError(f"{what}: the rule centres must be strictly increasing, at least {RULE_MIN_SPACING} apart, "
+                         f"to be tuned (got {c.tolist()})")
+    return np.concatenate([c[..., :1], np.log(np.expm1(d))], axis=-1)
+
+
+def _squash(u: Array, lo: float, hi: float) -> Array:
+    return jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * jax.nn.sigmoid(u))
+
+
+def _unsquash(g: Any, lo: float, hi: float, what: str) -> Array:
+    g = jnp.asarray(g)
+    if np.any(np.asarray(g) <= lo) or np.any(np.asarray(g) >= hi):
+        raise ValueError(f"{what} = {np.asarray(g)} is outside its tuning bounds ({lo}, {hi})")
+    s = (jnp.log(g) - math.log(lo)) / (math.log(hi) - math.log(lo))
+    return jnp.log(s) - jnp.log1p(-s)  # logit
 
 
 @dataclasses.dataclass(frozen=True)
 class GainSpace:
-    """Unconstrained coordinates u for the named positive gains:
+    """Unconstrained coordinates u for the named design parameters.
 
-        g = exp(log lo + (log hi - log lo) sigmoid(u)),
+    Positive gains: g = exp(log lo + (log hi - log lo) sigmoid(u)), so every g stays strictly
+    inside (lo, hi) and the map is smooth.  ``names``: fields of :class:`Gains` to tune, and any of
 
-    so every g stays strictly inside (lo, hi) and the map is smooth.  ``names``: fields of
-    :class:`Gains` to tune; ``bounds``: {name: (lo, hi)} (defaults: ``DEFAULT_BOUNDS``)."""
+    * ``"rules"`` — one rule base shared by every input of every approximator: Q centres, kept
+      strictly ordered (c_0 = u_0, c_l = c_{l-1} + δ + softplus(u_l)), and Q widths squashed into
+      ``RULE_WIDTH_BOUNDS`` (2Q scalars);
+    * ``"rules_input"`` — the same per approximator and input (2 Q Σ_a d_a scalars, d_a of
+      :func:`jaxdsc.fuzzy.input_dims`);
+    * ``"theta0"`` — θ̂_i(0) (n Q scalars, unbounded).
+
+    ``bounds``: {name: (lo, hi)} overrides of ``DEFAULT_BOUNDS``.  ``per_rule``: γ_i and σ̄_i of (61)
+    become one value per rule, (n, Q).  :meth:`explicit` puts the tuned extras into a scenario's
+    gains (from its static rule base and ``init.theta0``) so that the map has something to replace.
+    """
 
     names: tuple[str, ...] = DEFAULT_TUNED
     bounds: tuple[tuple[str, float, float], ...] = ()
+    per_rule: bool = False
 
     def __post_init__(self) -> None:
-        allowed = set(DEFAULT_BOUNDS)
+        allowed = set(DEFAULT_BOUNDS) | set(DESIGN_EXTRAS)
         for nme in self.names:
             if nme not in allowed:
-                raise ValueError(f"cannot tune gain {nme!r}; tunable: {sorted(allowed)}")
+                raise ValueError(f"cannot tune {nme!r}; tunable: {sorted(allowed)}")
+        if len(set(self.names)) != len(self.names):
+            raise ValueError(f"tuned names repeat: {list(self.names)}")
+        if "rules" in self.names and "rules_input" in self.names:
+            raise ValueError("tune either 'rules' (one shared rule base) or 'rules_input' (per input), not both")
         for nme, lo, hi in self.bounds:
-            if nme not in allowed:
+            if nme not in DEFAULT_BOUNDS:
                 raise ValueError(f"bounds for unknown gain {nme!r}")
             if not (0 < lo < hi and math.isfinite(hi)):
                 raise ValueError(f"bounds for {nme!r} must satisfy 0 < lo < hi < inf (got {lo}, {hi})")
+
+    @staticmethod
+    def ladder(rung: str) -> GainSpace:
+        """The design space of one rung of :data:`LADDER` ('d10', 'd17', 'd45', 'd125')."""
+        if rung not in LADDER:
+            raise ValueError(f"unknown ladder rung {rung!r}; allowed: {sorted(LADDER)}")
+        return GainSpace(**LADDER[rung])
+
+    @property
+    def rule_mode(self) -> str | None:
+        return "rules" if "rules" in self.names else "rules_input" if "rules_input" in self.names else None
 
     def bound(self, name: str) -> tuple[float, float]:
         for nme, lo, hi in self.bounds:
@@ -181,23 +255,75 @@ class GainSpace:
                 return lo, hi
         return DEFAULT_BOUNDS[name]
 
+    def explicit(self, sc: Scenario) -> Scenario:
+        """``sc`` (one scenario or a stacked batch) with the design parameters this space tunes
+        beyond the plain gains written into ``sc.gains``: the static rule base as
+        :class:`~jaxdsc.fuzzy.RuleParams`, ``init.theta0`` as ``gains.theta0``, per-rule γ and σ̄.
+        The closed loop is unchanged; parts already explicit are kept."""
+        g = sc.gains
+        lead = tuple(np.shape(sc.x0)[:-1])
+        n, q = sc.n, sc.rules.n_rules
+        ch: dict[str, Any] = {}
+        if self.rule_mode and g.rules is None:
+            rp = fuzzy.RuleParams.from_rules(sc.rules, n, jnp.asarray(g.lam).dtype)
+            ch["rules"] = jax.tree.map(lambda x: jnp.broadcast_to(x, lead + x.shape), rp)
+        if "theta0" in self.names and g.theta0 is None:
+            ch["theta0"] = sc.init.theta0
+        if self.per_rule:
+            for nme in ("gamma", "sigma_theta"):
+                x = jnp.asarray(getattr(g, nme))
+                if x.shape[len(lead):] == (n,):
+                    ch[nme] = jnp.broadcast_to(x[..., None], lead + (n, q))
+        return sc.replace(gains=g.replace(**ch)) if ch else sc
+
     def to_unconstrained(self, gains: Gains) -> dict[str, Array]:
+        """u of one design (unbatched gains, with the tuned extras explicit: see :meth:`explicit`)."""
         out = {}
         for nme in self.names:
-            lo, hi = self.bound(nme)
-            g = jnp.asarray(getattr(gains, nme))
-            if np.any(np.asarray(g) <= lo) or np.any(np.asarray(g) >= hi):
-                raise ValueError(f"gain {nme} = {np.asarray(g)} is outside its tuning bounds ({lo}, {hi})")
-            s = (jnp.log(g) - math.log(lo)) / (math.log(hi) - math.log(lo))
-            out[nme] = jnp.log(s) - jnp.log1p(-s)  # logit
+            if nme in ("rules", "rules_input"):
+                if gains.rules is None:
+                    raise ValueError(f"tuning {nme!r} needs gains.rules (GainSpace.explicit(scenario) sets them)")
+                c = np.concatenate([np.asarray(x) for x in gains.rules.centres])
+                w = np.concatenate([np.asarray(x) for x in gains.rules.widths])
+                if nme == "rules":
+                    if not (np.all(c == c[:1]) and np.all(w == w[:1])):
+                        raise ValueError("tuning 'rules' needs one rule base shared by every input; "
+                                         "tune 'rules_input' for per-input rules")
+                    c, w = c[0], w[0]
+                out["rules_centres"] = jnp.asarray(_ordered_inverse(c, "gains.rules.centres"), gains.lam.dtype)
+                out["rules_widths"] = _unsquash(jnp.asarray(w, gains.lam.dtype), *RULE_WIDTH_BOUNDS, "gains.rules.widths")
+            elif nme == "theta0":
+                if gains.theta0 is None:
+                    raise ValueError("tuning 'theta0' needs gains.theta0 (GainSpace.explicit(scenario) sets it)")
+                out["theta0"] = jnp.asarray(gains.theta0)
+            else:
+                out[nme] = _unsquash(getattr(gains, nme), *self.bound(nme), f"gain {nme}")
         return out
 
     def to_gains(self, u: Mapping[str, Array], base: Gains) -> Gains:
-        changes = {}
+        """The design of u: ``base`` (unbatched) with the tuned fields replaced."""
+        changes: dict[str, Any] = {}
         for nme in self.names:
-            lo, hi = self.bound(nme)
-            changes[nme] = jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * jax.nn.sigmoid(u[nme]))
+            if nme in ("rules", "rules_input"):
+                c = _ordered(u["rules_centres"])
+                w = _squash(u["rules_widths"], *RULE_WIDTH_BOUNDS)
+                dims = [x.shape[0] for x in base.rules.centres]
+                if nme == "rules":
+                    cs = tuple(jnp.broadcast_to(c, (d,) + c.shape) for d in dims)
+                    ws = tuple(jnp.broadcast_to(w, (d,) + w.shape) for d in dims)
+                else:
+                    cuts = np.cumsum(dims)[:-1]
+                    cs, ws = tuple(jnp.split(c, cuts)), tuple(jnp.split(w, cuts))
+                changes["rules"] = fuzzy.RuleParams(centres=cs, widths=ws)
+            elif nme == "theta0":
+                changes["theta0"] = u["theta0"]
+            else:
+                changes[nme] = _squash(u[nme], *self.bound(nme))
         return base.replace(**changes)
+
+    def size(self, u: Mapping[str, Array]) -> int:
+        """Number of tuned scalars d."""
+        return int(sum(np.size(v) for v in jax.tree.leaves(u)))
 
     def check(self, batch: Scenario) -> None:
         """Raise ValueError if a gain inside its bounds could break ``batch``'s invariants:
@@ -213,6 +339,9 @@ class GainSpace:
 # ----------------------------------------------------------------------------------------------
 # gradients over a batch
 # ----------------------------------------------------------------------------------------------
+
+
+OBJECTIVES = ("mean", "log", "unit")
 
 
 @functools.lru_cache(maxsize=32)
@@ -234,7 +363,9 @@ def batch_value_and_grad(
     ~ proportional to the number of tuned scalars; for a few gains).
     objective: 'mean' — the gradient of mean J; 'log' — the gradient of mean log J (each
     sample's gradient divided by its J), which keeps one badly-behaved plant whose J is 100×
-    the others' from dictating the step.  The returned value is mean J either way.
+    the others' from dictating the step; 'unit' — the mean of the per-sample gradients each
+    scaled to unit norm (a per-sample normalisation instead of one global clip: only
+    directions are averaged).  The returned value is mean J in every case.
     micro_batch: evaluate the batch in sequential slices of this many samples (gradient
     accumulation): peak memory is that of one slice, the result is the same.  None: all at once.
     scheme: how reverse mode stores the trajectory: 'tape' (default; a tape of the node samples
@@ -247,8 +378,8 @@ def batch_value_and_grad(
         raise ValueError(f"scheme must be 'tape' or 'nested' (got {scheme!r})")
     if mode not in ("reverse", "forward"):
         raise ValueError(f"mode must be 'reverse' or 'forward' (got {mode!r})")
-    if objective not in ("mean", "log"):
-        raise ValueError(f"objective must be 'mean' or 'log' (got {objective!r})")
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES} (got {objective!r})")
     if micro_batch is not None and micro_batch < 1:
         raise ValueError(f"micro_batch must be a positive int or None (got {micro_batch!r})")
 
@@ -296,8 +427,13 @@ def batch_value_and_grad(
                 0.0, gr),
             grad,
         )
-        if objective == "log":
-            grad = jax.tree.map(lambda gr: gr / j[(...,) + (None,) * (gr.ndim - 1)], grad)
+        if objective in ("log", "unit"):
+            if objective == "log":
+                scale = j
+            else:  # each sample's gradient to unit norm (zero ones stay zero)
+                sq = sum(jnp.sum(gr * gr, axis=tuple(range(1, gr.ndim))) for gr in jax.tree.leaves(grad))
+                scale = jnp.where(sq > 0, jnp.sqrt(sq), 1.0)
+            grad = jax.tree.map(lambda gr: gr / scale[(...,) + (None,) * (gr.ndim - 1)], grad)
         return jnp.mean(j), jax.tree.map(lambda gr: jnp.mean(gr, axis=0), grad), dict(aux, cost=j)
 
     return jax.jit(f)
@@ -332,13 +468,34 @@ def batch_cost(space: GainSpace) -> Callable[[dict[str, Array], Scenario, CostWe
     return jax.jit(f)
 
 
+@functools.lru_cache(maxsize=32)
+def population_cost(space: GainSpace) -> Callable[[dict[str, Array], Scenario, CostWeights], tuple[Array, dict]]:
+    """Jitted ``f(U, batch, weights) -> (mean J per candidate (P,), per-sample aux (P, B))``: P
+    candidate designs (every leaf of U with a leading axis P) on the same batch of B plants, run
+    as one batch-last scan of P × B closed loops (how the population of CMA-ES is evaluated)."""
+
+    def f(U: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array]]:
+        p = jax.tree.leaves(U)[0].shape[0]
+        nb = batch.x0.shape[0]
+        big = jax.tree.map(lambda x: jnp.broadcast_to(x[None], (p,) + x.shape).reshape((p * nb,) + x.shape[1:]),
+                           batch)
+        ub = jax.tree.map(lambda v: jnp.repeat(v, nb, axis=0), U)
+        j, aux = batch_tracking_cost(big, jax.vmap(space.to_gains)(ub, big.gains), w, checkpoint=False)
+        aux = jax.tree.map(lambda x: x.reshape((p, nb) + x.shape[1:]), dict(aux, cost=j))
+        return jnp.mean(aux["cost"], axis=1), aux
+
+    return jax.jit(f)
+
+
 # ----------------------------------------------------------------------------------------------
-# the optimiser loop
+# the optimiser loop and its methods
 # ----------------------------------------------------------------------------------------------
 
 
 class TuneState(NamedTuple):
-    """Everything needed to resume: iteration, parameters, optimiser state, best so far, history."""
+    """Everything needed to resume: iteration, parameters, the method's state, best so far,
+    history, and the wall time (s, compilation excluded), compile time (s) and closed-loop
+    simulations spent so far."""
 
     it: int
     u: dict[str, Array]
@@ -347,6 +504,10 @@ class TuneState(NamedTuple):
     best_cost: float
     stale: int
     history: list[dict[str, float]]
+    wall_s: float = 0.0
+    compile_s: float = 0.0
+    sims: int = 0
+    last_eval: dict[str, Array] | None = None  # the design whose cost the last history row reports
 
 
 def make_optimizer(lr: float = 0.1, iters: int = 100, clip: float = 1.0) -> optax.GradientTransformation:
@@ -358,9 +519,332 @@ def make_optimizer(lr: float = 0.1, iters: int = 100, clip: float = 1.0) -> opta
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(sched))
 
 
-def init_state(space: GainSpace, gains: Gains, opt: optax.GradientTransformation) -> TuneState:
-    u = space.to_unconstrained(as_float(gains))
-    return TuneState(it=0, u=u, opt_state=opt.init(u), best_u=u, best_cost=float("inf"), stale=0, history=[])
+class Step(NamedTuple):
+    """What one iteration of a method returns to :func:`optimize`.
+
+    u_eval, cost: the best design evaluated in this iteration and its mean batch cost J;
+    u_next, opt_state: where the method goes next; sims: closed-loop simulations this iteration
+    (one plant over the training horizon; a reverse-mode gradient counts as one); row: extra
+    entries for the history."""
+
+    u_eval: dict[str, Array]
+    cost: float
+    u_next: dict[str, Array]
+    opt_state: Any
+    sims: int
+    row: dict[str, float]
+
+
+def _row(aux: dict[str, Array]) -> dict[str, float]:
+    return {"diverged_frac": float(np.mean(np.asarray(aux["diverged"]))),
+            "rms_z1": float(np.mean(np.asarray(aux["rms_z1"])))}
+
+
+def _nb(batch: Scenario) -> int:
+    return int(batch.x0.shape[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class Gradient:
+    """A first-order optax method on the batch gradient (:func:`batch_value_and_grad`): one
+    value-and-gradient of the batch per iteration.  ``opt``: any optax transformation (default
+    :func:`make_optimizer`: Adam, global clip, warmup-cosine); ``mode``, ``objective``: see
+    :func:`batch_value_and_grad`.  ``horizon``: a truncated training window (s): the gradient is
+    taken over the first ``horizon`` seconds of every training loop only (cheaper, and fewer kinks),
+    while the cost reported (and used for the best iterate) stays the full training horizon's,
+    from one forward pass."""
+
+    opt: optax.GradientTransformation = dataclasses.field(default_factory=make_optimizer)
+    mode: str = "reverse"
+    objective: str = "mean"
+    horizon: float | None = None
+    name: str = "adam"
+
+    def init(self, u: dict[str, Array]) -> Any:
+        return self.opt.init(u)
+
+    def _f(self, space: GainSpace) -> Callable:
+        return _gradient_step(space, self)
+
+    def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
+        _warm(self._f(space), u, opt_state, train, w)
+        if self.horizon is not None:
+            jax.block_until_ready(batch_cost(space)(u, train, w))
+
+    def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
+        j, aux, grad, u_next, opt_state = self._f(space)(u, opt_state, train, w)
+        row = dict(_row(aux), grad_norm=float(optax.tree.norm(grad)))
+        sims = _nb(train)
+        if self.horizon is not None:
+            row["window_cost"] = float(j)
+            j, aux = batch_cost(space)(u, train, w)
+            row.update(_row(aux))
+            sims = _nb(train) * (1 + self.horizon / train.config.t_final)  # a window counts as its share
+        return Step(u, float(j), u_next, opt_state, sims, row)
+
+    def window(self, train: Scenario) -> Scenario:
+        """The training batch on the truncated window (``horizon``), validated."""
+        if self.horizon is None:
+            return train
+        if not 0 < self.horizon <= train.config.t_final:
+            raise ValueError(f"Gradient.horizon must be in (0, t_final = {train.config.t_final}] s (got {self.horizon})")
+        short = train.with_config(t_final=float(self.horizon), transient=None)
+        scenario_validate_config(short.config)
+        return short
+
+    def payload(self, opt_state: Any) -> Any:
+        return [np.asarray(x) for x in jax.tree.leaves(opt_state)]
+
+    def restore(self, data: Any, u: dict[str, Array]) -> Any:
+        return _restore_leaves(self.init(u), data)
+
+
+@functools.lru_cache(maxsize=16)
+def _gradient_step(space: GainSpace, method: Gradient) -> Callable:
+    vg = batch_value_and_grad(space, method.mode, method.objective)
+
+    def f(u: dict, opt_state: Any, train: Scenario, w: CostWeights) -> tuple:
+        j, grad, aux = vg(u, method.window(train), w)
+        updates, opt_state = method.opt.update(grad, opt_state, u)
+        return j, aux, grad, optax.apply_updates(u, updates), opt_state
+
+    return jax.jit(f)
+
+
+def _warm(f: Callable, u: dict, opt_state: Any, train: Scenario, w: CostWeights) -> None:
+    """Compile (and run, results discarded) a jitted step for the start and for the state after
+    one update (whose optimiser state may differ in dtype or weak type from the initial one)."""
+    out = f(u, opt_state, train, w)
+    jax.block_until_ready(f(out[3], out[4], train, w))
+
+
+def _restore_leaves(template: Any, leaves: Any) -> Any:
+    leaves_t, treedef = jax.tree.flatten(template)
+    if len(leaves) != len(leaves_t) or any(np.shape(a) != np.shape(b) or np.asarray(a).dtype != np.asarray(b).dtype
+                                           for a, b in zip(leaves, leaves_t, strict=True)):
+        raise ValueError("the saved optimiser state does not fit this method (different settings or optax?)")
+    return jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves])
+
+
+@functools.lru_cache(maxsize=16)
+def _lbfgs_step(space: GainSpace, method: LBFGS) -> Callable:
+    objective, opt = method.objective, method.opt
+    vg = batch_value_and_grad(space, method.mode, "log" if objective == "log" else "mean")
+    cost = batch_cost(space)
+
+    def value(j: Array) -> Array:  # the objective L-BFGS minimises, from the per-sample costs
+        return jnp.mean(jnp.log(j)) if objective == "log" else jnp.mean(j)
+
+    def f(u: dict, opt_state: Any, train: Scenario, w: CostWeights) -> tuple:
+        j, grad, aux = vg(u, train, w)
+        updates, opt_state = opt.update(grad, opt_state, u, value=value(aux["cost"]), grad=grad,
+                                        value_fn=lambda uu: value(cost(uu, train, w)[1]["cost"]))
+        return j, aux, grad, optax.apply_updates(u, updates), opt_state
+
+    return jax.jit(f)
+
+
+@dataclasses.dataclass(frozen=True)
+class LBFGS:
+    """L-BFGS (``optax.lbfgs``, ``memory`` pairs) on the deterministic training batch, with a
+    backtracking (Armijo) line search that needs only batch costs (forward simulations, at most
+    ``linesearch_steps`` per iteration).  ``objective``: 'mean' (minimise mean J) or 'log'
+    (minimise mean log J); its value and gradient are consistent, as the line search needs."""
+
+    memory: int = 10
+    linesearch_steps: int = 12
+    max_step: float = 1.0
+    objective: str = "log"
+    mode: str = "reverse"
+    name: str = "lbfgs"
+
+    def __post_init__(self) -> None:
+        if self.objective not in ("mean", "log"):
+            raise ValueError(f"LBFGS objective must be 'mean' or 'log' (got {self.objective!r})")
+
+    @property
+    def opt(self) -> optax.GradientTransformationExtraArgs:
+        ls = optax.scale_by_backtracking_linesearch(max_backtracking_steps=self.linesearch_steps,
+                                                    max_learning_rate=self.max_step)
+        return optax.lbfgs(memory_size=self.memory, linesearch=ls)
+
+    def init(self, u: dict[str, Array]) -> Any:
+        return self.opt.init(u)
+
+    def _f(self, space: GainSpace) -> Callable:
+        return _lbfgs_step(space, self)
+
+    def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
+        _warm(self._f(space), u, opt_state, train, w)
+
+    def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
+        j, aux, grad, u_next, opt_state = self._f(space)(u, opt_state, train, w)
+        n_ls = int(optax.tree.get(opt_state, "num_linesearch_steps"))
+        return Step(u, float(j), u_next, opt_state, _nb(train) * (1 + n_ls),
+                    dict(_row(aux), grad_norm=float(optax.tree.norm(grad)), linesearch_steps=n_ls,
+                         step_size=float(optax.tree.get(opt_state, "learning_rate"))))
+
+    payload = Gradient.payload
+    restore = Gradient.restore
+
+
+class _Randn:
+    """N(0, 1) draws for ``cma`` from a seeded NumPy Generator (picklable, so a checkpoint of the
+    strategy carries its random stream: a resumed run draws what an uninterrupted one would)."""
+
+    def __init__(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, *shape: int) -> np.ndarray:
+        return self.rng.standard_normal(shape)
+
+
+def _flat(u: dict[str, Array]) -> tuple[np.ndarray, Callable[[np.ndarray], dict[str, Array]]]:
+    flat, unravel = jax.flatten_util.ravel_pytree(u)
+    dtype = flat.dtype
+    return np.asarray(flat, np.float64), lambda x: unravel(jnp.asarray(x, dtype))
+
+
+@dataclasses.dataclass(frozen=True)
+class CMAES:
+    """CMA-ES (Hansen's reference implementation, the ``cma`` package) in the unconstrained
+    coordinates u.  Each iteration asks for a population of ``popsize`` designs (default
+    4 + 3 ln d), evaluates them together as one batch-last scan of popsize × B closed loops
+    (:func:`population_cost`), and tells their mean batch costs.  The first iteration evaluates
+    the start.  ``sigma0``: initial step size in u; ``seed``: its random stream."""
+
+    sigma0: float = 0.5
+    popsize: int | None = None
+    seed: int = 0
+    name: str = "cmaes"
+
+    def init(self, u: dict[str, Array]) -> Any:
+        import cma
+
+        x0, _ = _flat(u)
+        opts = {"seed": self.seed + 1, "verbose": -9, "randn": _Randn(self.seed)}
+        if self.popsize is not None:
+            opts["popsize"] = int(self.popsize)
+        return {"started": False, "es": cma.CMAEvolutionStrategy(x0, float(self.sigma0), opts)}
+
+    def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
+        lam = opt_state["es"].popsize
+        jax.block_until_ready(population_cost(space)(broadcast(u, lam), train, w))
+        jax.block_until_ready(batch_cost(space)(u, train, w))
+
+    def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
+        if not opt_state["started"]:
+            j, aux = batch_cost(space)(u, train, w)
+            return Step(u, float(j), u, {"started": True, "es": opt_state["es"]}, _nb(train), _row(aux))
+        es = copy.deepcopy(opt_state["es"])  # the state passed in stays as it was (pure update)
+        _, unravel = _flat(u)
+        xs = es.ask()
+        cand = jax.tree.map(lambda *v: jnp.stack(v), *[unravel(x) for x in xs])
+        jm, aux = population_cost(space)(cand, train, w)
+        jm = np.asarray(jm, np.float64)
+        es.tell(xs, jm.tolist())
+        b = int(np.argmin(jm))
+        row = {"diverged_frac": float(np.mean(np.asarray(aux["diverged"])[b])),
+               "rms_z1": float(np.mean(np.asarray(aux["rms_z1"])[b])),
+               "pop_median_cost": float(np.median(jm)), "sigma": float(es.sigma)}
+        return Step(unravel(xs[b]), float(jm[b]), unravel(es.mean), {"started": True, "es": es},
+                    len(xs) * _nb(train), row)
+
+    def payload(self, opt_state: Any) -> Any:
+        return pickle.dumps(opt_state, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def restore(self, data: Any, u: dict[str, Array]) -> Any:
+        return pickle.loads(data)
+
+
+@dataclasses.dataclass(frozen=True)
+class OnePlusOneES:
+    """(1+1)-ES in the unconstrained coordinates: each iteration evaluates one candidate
+    u + scale N(0, I) around the incumbent and keeps it if its batch cost is lower; after
+    ``population`` candidates in a row without an improvement the scale shrinks by 0.7.  The
+    first iteration evaluates the start.  (This was ``random_search``.)"""
+
+    scale: float = 0.5
+    seed: int = 0
+    population: int = 8
+    name: str = "random"
+
+    def init(self, u: dict[str, Array]) -> Any:
+        return {"started": False, "scale": float(self.scale), "tried": 0, "improved": False,
+                "rng": np.random.default_rng(self.seed).bit_generator.state}
+
+    def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
+        jax.block_until_ready(batch_cost(space)(u, train, w))
+
+    def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
+        st = dict(opt_state)
+        cost = batch_cost(space)
+        if not st["started"]:
+            j, aux = cost(u, train, w)
+            st.update(started=True, best=float(j))
+            return Step(u, float(j), u, st, _nb(train), _row(aux))
+        rng = np.random.default_rng()
+        rng.bit_generator.state = st["rng"]
+        # draws in sorted key order (the pytree order), so a restored dict draws the same
+        cand = {k: u[k] + st["scale"] * jnp.asarray(rng.standard_normal(np.shape(u[k])), u[k].dtype) for k in sorted(u)}
+        st["rng"] = rng.bit_generator.state
+        j, aux = cost(cand, train, w)
+        j = float(j)
+        better = j < st["best"]
+        if better:
+            st.update(best=j, improved=True)
+        st["tried"] += 1
+        if st["tried"] == self.population:
+            if not st["improved"]:
+                st["scale"] *= 0.7
+            st.update(tried=0, improved=False)
+        return Step(cand, j, cand if better else u, st, _nb(train), dict(_row(aux), scale=st["scale"]))
+
+    def payload(self, opt_state: Any) -> Any:
+        return dict(opt_state)
+
+    def restore(self, data: Any, u: dict[str, Array]) -> Any:
+        return dict(data)
+
+
+METHODS = ("adam", "lbfgs", "cmaes", "random")
+
+
+def make_method(name: str, **kw: Any) -> Any:
+    """A method object by its CLI name: 'adam' (:class:`Gradient` with :func:`make_optimizer`;
+    keywords lr, iters, clip, mode, objective), 'lbfgs' (:class:`LBFGS`), 'cmaes' (:class:`CMAES`),
+    'random' (:class:`OnePlusOneES`)."""
+    if name == "adam":
+        opt = make_optimizer(kw.pop("lr", 0.1), kw.pop("iters", 100), kw.pop("clip", 1.0))
+        return Gradient(opt=opt, **kw)
+    cls = {"lbfgs": LBFGS, "cmaes": CMAES, "random": OnePlusOneES}.get(name)
+    if cls is None:
+        raise ValueError(f"unknown method {name!r}; allowed: {list(METHODS)}")
+    return cls(**kw)
+
+
+def _as_method(method: Any, opt: Any, mode: str, objective: str) -> Any:
+    if method is None:
+        return Gradient(opt=opt if opt is not None else make_optimizer(), mode=mode, objective=objective)
+    if isinstance(method, str):
+        return make_method(method)
+    return method
+
+
+def start_point(space: GainSpace, sc: Scenario | Gains) -> dict[str, Array]:
+    """u of a starting design: an unbatched scenario (its gains, made explicit for ``space``) or gains."""
+    g = space.explicit(sc).gains if isinstance(sc, Scenario) else sc
+    return space.to_unconstrained(as_float(g))
+
+
+def init_state(space: GainSpace, start: Scenario | Gains, opt: Any = None) -> TuneState:
+    """The state before the first iteration.  ``start``: the starting design (a scenario, whose
+    gains are made explicit for ``space``, or gains); ``opt``: a method object (:class:`Gradient`,
+    :class:`LBFGS`, :class:`CMAES`, :class:`OnePlusOneES`), an optax transformation (= Gradient
+    with it) or None (the default Gradient)."""
+    u = start_point(space, start)
+    m = opt if hasattr(opt, "step") else _as_method(None, opt, "reverse", "mean")
+    return TuneState(it=0, u=u, opt_state=m.init(u), best_u=u, best_cost=float("inf"), stale=0, history=[])
 
 
 def optimize(
@@ -368,83 +852,125 @@ def optimize(
     train: Scenario,
     weights: CostWeights,
     iters: int,
-    opt: optax.GradientTransformation,
-    state: TuneState,
+    opt: optax.GradientTransformation | None = None,
+    state: TuneState | None = None,
     patience: int = 20,
     mode: str = "reverse",
     callback: Callable[[TuneState, dict[str, float]], None] | None = None,
     objective: str = "mean",
+    *,
+    method: Any = None,
+    budget_s: float | None = None,
 ) -> TuneState:
     """Run (or continue) the optimisation from ``state`` up to ``iters`` iterations.
 
-    Early stopping after ``patience`` iterations without a 0.1 % improvement of the best
-    batch cost.  ``callback(state, row)`` runs after each iteration (checkpointing, progress).
-    Deterministic: the same inputs give the same iterates (so a resumed run ends identically).
+    method: a method object (:class:`Gradient`, :class:`LBFGS`, :class:`CMAES`,
+    :class:`OnePlusOneES`) or its name (:func:`make_method`); None: :class:`Gradient` with
+    ``opt`` (default :func:`make_optimizer`), ``mode`` and ``objective``.
+    budget_s: stop once the wall time spent in iterations (``state.wall_s``, summed over resumed
+    sessions) reaches this many seconds.  Compilation is excluded: before the first timed
+    iteration of a call each program is compiled and run once, and that time goes to
+    ``state.compile_s``.  Early stopping after ``patience`` iterations without a 0.1 %
+    improvement of the best batch cost.  ``callback(state, row)`` runs after each iteration
+    (checkpointing, progress).  Each history row has iter, cost (of the design evaluated),
+    best_cost, wall_s, sims.  Deterministic: the same inputs give the same iterates (so a
+    resumed run ends identically).
     """
+    m = _as_method(method, opt, mode, objective)
     space.check(train)
-    vg = batch_value_and_grad(space, mode, objective)
-    while state.it < iters and state.stale < patience:
-        j, grad, aux = vg(state.u, train, weights)
-        j = float(j)
-        updates, opt_state = opt.update(grad, state.opt_state, state.u)
-        u_new = optax.apply_updates(state.u, updates)
-        improved = j < state.best_cost * (1 - 1e-3)
-        row = {"iter": state.it, "cost": j, "grad_norm": float(optax.tree.norm(grad)),
-               "diverged_frac": float(np.mean(np.asarray(aux["diverged"]))),
-               "rms_z1": float(np.mean(np.asarray(aux["rms_z1"])))}
+    train = space.explicit(train)
+    if state is None:
+        state = init_state(space, jax.tree.map(lambda x: x[0], train), m)
+
+    def more(st: TuneState) -> bool:
+        return st.it < iters and st.stale < patience and (budget_s is None or st.wall_s < budget_s)
+
+    if more(state):
+        t0 = time.perf_counter()
+        m.warmup(space, state.u, state.opt_state, train, weights)
+        state = state._replace(compile_s=state.compile_s + time.perf_counter() - t0)
+    while more(state):
+        t0 = time.perf_counter()
+        r = m.step(space, state.u, state.opt_state, train, weights)
+        wall = state.wall_s + time.perf_counter() - t0
+        improved = r.cost < state.best_cost * (1 - 1e-3)
+        best = r.cost < state.best_cost
+        row = {"iter": state.it, "cost": r.cost, **r.row, "best_cost": min(r.cost, state.best_cost),
+               "wall_s": wall, "sims": state.sims + r.sims}
         state = TuneState(
             it=state.it + 1,
-            u=u_new,
-            opt_state=opt_state,
-            best_u=state.u if j < state.best_cost else state.best_u,
-            best_cost=min(j, state.best_cost),
+            u=r.u_next,
+            opt_state=r.opt_state,
+            best_u=r.u_eval if best else state.best_u,
+            best_cost=min(r.cost, state.best_cost),
             stale=0 if improved else state.stale + 1,
             history=state.history + [row],
+            wall_s=wall,
+            compile_s=state.compile_s,
+            sims=state.sims + r.sims,
+            last_eval=r.u_eval,
         )
         if callback is not None:
             callback(state, row)
     return state
 
 
-def random_search(
+def state_to_payload(state: TuneState, method: Any) -> dict[str, Any]:
+    """A picklable dict of a TuneState (arrays as NumPy; the method's state by ``method.payload``:
+    the optax state as its list of leaves, so the pickle holds no optax classes)."""
+    np_tree = functools.partial(jax.tree.map, np.asarray)
+    return {"it": int(state.it), "u": np_tree(state.u), "opt": method.payload(state.opt_state),
+            "best_u": np_tree(state.best_u), "best_cost": float(state.best_cost), "stale": int(state.stale),
+            "history": [dict(r) for r in state.history], "wall_s": float(state.wall_s),
+            "compile_s": float(state.compile_s), "sims": int(state.sims)}
+
+
+def state_from_payload(d: Mapping[str, Any], method: Any) -> TuneState:
+    """Inverse of :func:`state_to_payload`; ValueError if the saved method state does not fit."""
+    u = {k: jnp.asarray(v) for k, v in d["u"].items()}
+    saved = d["opt"] if "opt" in d else d["opt_leaves"]  # "opt_leaves": checkpoints of the Adam-only tuner
+    return TuneState(it=int(d["it"]), u=u, opt_state=method.restore(saved, u),
+                     best_u={k: jnp.asarray(v) for k, v in d["best_u"].items()}, best_cost=float(d["best_cost"]),
+                     stale=int(d["stale"]), history=[dict(r) for r in d["history"]],
+                     wall_s=float(d.get("wall_s", 0.0)), compile_s=float(d.get("compile_s", 0.0)),
+                     sims=int(d.get("sims", 0)))
+
+
+def one_plus_one_es(
     space: GainSpace,
     train: Scenario,
     weights: CostWeights,
-    base: Gains,
+    base: Gains | Scenario,
     n_evals: int,
     seed: int = 0,
     scale: float = 0.5,
     population: int = 8,
 ) -> tuple[dict[str, Array], list[float]]:
-    """(1+λ)-style random search in the unconstrained space: each generation perturbs the
-    incumbent with N(0, scale²) noise (``population`` candidates), keeps the best, and shrinks
-    the scale when nothing improves.  ``n_evals`` counts batch-cost evaluations (each one
-    simulates the whole training batch, like one gradient iteration's forward pass).
+    """:class:`OnePlusOneES` for ``n_evals`` batch-cost evaluations (each simulates the whole
+    training batch, like one gradient iteration's forward pass; the first is the start ``base``).
     Returns (best u, best cost after each evaluation)."""
-    space.check(train)
-    cost = batch_cost(space)
-    rng = np.random.default_rng(seed)
-    u = space.to_unconstrained(as_float(base))
-    best = float(cost(u, train, weights)[0])
-    trace = [best]
-    while len(trace) < n_evals:
-        improved = False
-        for _ in range(population):
-            if len(trace) >= n_evals:
-                break
-            cand = {k: v + scale * jnp.asarray(rng.standard_normal(np.shape(v)), v.dtype) for k, v in u.items()}
-            j = float(cost(cand, train, weights)[0])
-            if j < best:
-                best, u, improved = j, cand, True
-            trace.append(best)
-        if not improved:
-            scale *= 0.7
-    return u, trace
+    st = optimize(space, train, weights, n_evals, state=init_state(space, base, OnePlusOneES(scale, seed, population)),
+                  patience=n_evals + 1, method=OnePlusOneES(scale, seed, population))
+    return st.best_u, [r["best_cost"] for r in st.history]
+
+
+random_search = one_plus_one_es  # the earlier name
 
 
 def gains_to_dict(g: Gains) -> dict[str, Any]:
-    """JSON-friendly dict of a Gains pytree."""
-    return {f.name: np.asarray(getattr(g, f.name)).tolist() for f in dataclasses.fields(g)}
+    """JSON-friendly dict of a Gains pytree (optional fields that are None are left out; a traced
+    rule base as {"centres": [...], "widths": [...]}, one nested list per approximator)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(g):
+        v = getattr(g, f.name)
+        if v is None:
+            continue
+        if isinstance(v, fuzzy.RuleParams):
+            out[f.name] = {"centres": [np.asarray(x).tolist() for x in v.centres],
+                           "widths": [np.asarray(x).tolist() for x in v.widths]}
+        else:
+            out[f.name] = np.asarray(v).tolist()
+    return out
 
 
 def gains_from_dict(d: Mapping[str, Any], like: Gains) -> Gains:
@@ -453,6 +979,21 @@ def gains_from_dict(d: Mapping[str, Any], like: Gains) -> Gains:
     bad = set(d) - known
     if bad:
         raise ValueError(f"unknown gain field(s) {sorted(bad)}")
-    return like.replace(**{k: jnp.asarray(v, jnp.asarray(getattr(like, k)).dtype) for k, v in d.items()})
+    dtype = jnp.asarray(like.lam).dtype
+    ch: dict[str, Any] = {}
+    for k, v in d.items():
+        if k == "rules":
+            if not isinstance(v, Mapping) or set(v) != {"centres", "widths"}:
+                raise ValueError("gains field 'rules' must be {'centres': [...], 'widths': [...]}")
+            ch[k] = fuzzy.RuleParams(centres=tuple(jnp.asarray(x, dtype) for x in v["centres"]),
+                                     widths=tuple(jnp.asarray(x, dtype) for x in v["widths"]))
+        else:
+            ch[k] = jnp.asarray(v, dtype)
+    return like.replace(**ch)
 
 
+def design_dict(space: GainSpace, g: Gains) -> dict[str, Any]:
+    """The tuned part of a design as JSON-friendly values (for logs): the named gains, the rule
+    base ('rules'/'rules_input') and θ̂(0)."""
+    full = gains_to_dict(g)
+    return {n: full["rules" if n in ("rules", "rules_input") else n] for n in space.names}

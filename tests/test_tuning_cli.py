@@ -198,3 +198,27 @@ def test_init_fine_tunes_from_an_earlier_run(full_run: Path, tmp_path: Path,
     assert "init" in capsys.readouterr().err
     assert cli.main([*TINY, "--init", str(tmp_path / "missing"), "--out", str(tmp_path / "y")]) == 2
     assert "--init" in capsys.readouterr().err
+
+
+def test_cmaes_with_rules_budget_and_resume_refusal(tmp_path: Path) -> None:
+    """--method cmaes on gains + the rule base + θ̂(0) under a wall-clock budget, end to end; the run
+    records method, d, budget, wall and compile time; a resume with another method is refused."""
+    out = tmp_path / "cma"
+    args = [*TINY[:-3], "--tune", "lam,rules,theta0", "--quiet", "--method", "cmaes", "--popsize", "4",
+            "--budget-s", "0.5", "--iters", "50", "--out", str(out)]
+    assert cli.main(args) == 0
+    d = _json(out / "gains.json")
+    opt = d["optimisation"]
+    assert opt["method"] == "cmaes" and opt["d"] == 2 + 14 + 14 and opt["budget_s"] == 0.5
+    assert opt["stopped_by"] in ("budget", "patience") and 1 <= opt["iterations"] < 50
+    assert opt["wall_s_iterations"] >= 0.5 or opt["stopped_by"] == "patience"
+    assert opt["compile_s"] > 0
+    assert math.isfinite(d["costs"]["heldout"]["tuned"]["cost"])
+    assert set(d["tuned"]["rules"]) == {"centres", "widths"} and len(d["tuned"]["theta0"]) == 2
+    c = d["tuned"]["rules"]["centres"][0][0]
+    assert all(b > a for a, b in zip(c, c[1:], strict=False))  # ordered centres
+    assert d["settings"]["method"] == "cmaes" and d["settings"]["bounds"]["theta0"] is None
+    # resuming with another method is refused, naming the setting
+    with pytest.raises(cli.SettingsError, match="method"):
+        cli.run(cli.build_parser().parse_args([*args[:-6], "--method", "random", "--budget-s", "0.5", "--iters", "50",
+                                               "--out", str(out), "--resume"]))

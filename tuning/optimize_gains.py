@@ -53,6 +53,7 @@ from jaxdsc._cli import positive_float as _positive_float
 from jaxdsc._cli import positive_int as _positive_int
 
 PROG = "optimize_gains.py"
+METHODS = ("adam", "lbfgs", "cmaes", "random")
 FORMAT = 1
 CHECKPOINT = "checkpoint.pkl"
 LOG = "log.jsonl"
@@ -65,7 +66,8 @@ RECORD = ("t", "z1", "v", "valid")
 
 # Settings that define the sequence of iterates: a resumed run must match them exactly.
 TRAIN_KEYS = ("preset", "batch", "horizon", "dt", "seed", "weights", "tune", "lr", "mode", "objective", "patience",
-              "schedule_iters", "clip", "heldout_seed_offset", "init")
+              "schedule_iters", "clip", "heldout_seed_offset", "init", "method", "method_options", "budget_s",
+              "per_rule")
 
 # CLI option -> CostWeights field
 WEIGHT_OPTIONS = {"w_track": "track", "w_late": "late", "w_effort": "effort", "w_chatter": "chatter",
@@ -82,16 +84,19 @@ class SettingsError(Exception):
 
 
 def _gain_names(text: str) -> tuple[str, ...]:
-    from jaxdsc.tune import DEFAULT_BOUNDS
+    from jaxdsc.tune import DEFAULT_BOUNDS, DESIGN_EXTRAS
 
+    allowed = tuple(DEFAULT_BOUNDS) + DESIGN_EXTRAS
     names = [s.strip() for s in text.split(",") if s.strip()]
     if not names:
         raise argparse.ArgumentTypeError("give at least one gain name")
-    bad = [n for n in names if n not in DEFAULT_BOUNDS]
+    bad = [n for n in names if n not in allowed]
     if bad:
-        raise argparse.ArgumentTypeError(f"cannot tune {', '.join(bad)}; tunable gains: {', '.join(DEFAULT_BOUNDS)}")
-    # canonical order (that of DEFAULT_BOUNDS), duplicates dropped: the order has no meaning
-    return tuple(n for n in DEFAULT_BOUNDS if n in names)
+        raise argparse.ArgumentTypeError(f"cannot tune {', '.join(bad)}; tunable: {', '.join(allowed)}")
+    if "rules" in names and "rules_input" in names:
+        raise argparse.ArgumentTypeError("tune either 'rules' (one shared rule base) or 'rules_input', not both")
+    # canonical order (gains as in DEFAULT_BOUNDS, then the extras), duplicates dropped
+    return tuple(n for n in allowed if n in names)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -158,6 +163,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="softness of the smooth maximum: s log sum exp(|v_k|/s), at most s log(steps) above max|v|")
 
     o = p.add_argument_group("optimiser")
+    o.add_argument("--method", choices=METHODS, default="adam",
+                   help="adam: Adam on the batch gradient; lbfgs: L-BFGS with a backtracking line search "
+                        "(--objective mean|log); cmaes: CMA-ES (population evaluated as one batch); random: (1+1)-ES")
+    o.add_argument("--budget-s", type=_positive_float, default=None, metavar="S",
+                   help="wall-clock budget of the iterations in seconds (compilation excluded, reported apart); "
+                        "the run also stops at --iters or by --patience")
+    o.add_argument("--sigma0", type=_positive_float, default=0.5, help="CMA-ES initial step size / (1+1)-ES scale, in u")
+    o.add_argument("--popsize", type=_positive_int, default=None, help="CMA-ES population (default 4 + 3 ln d)")
+    o.add_argument("--per-rule", action="store_true", help="tune gamma and sigma_theta per rule, (n, Q)")
     o.add_argument("--iters", type=_positive_int, default=100, metavar="N",
                    help="stop after N gradient iterations (may grow on --resume)")
     o.add_argument("--lr", type=_positive_float, default=0.1, help="peak learning rate (warmup-cosine schedule)")
@@ -168,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--mode", choices=("reverse", "forward"), default="reverse",
                    help="gradient mode: reverse (adjoint through a tape of the delayed signals) or forward "
                         "(one pass carrying a tangent per gain scalar; for a few gains)")
-    o.add_argument("--objective", choices=("log", "mean"), default="log",
+    o.add_argument("--objective", choices=("log", "mean", "unit"), default="log",
                    help="gradient of mean log J (robust when one plant's J dwarfs the others') or of mean J")
     o.add_argument("--patience", type=_positive_int, default=20, metavar="N",
                    help="early stop after N iterations without a 0.1%% improvement of the best batch cost")
@@ -270,7 +284,7 @@ class Progress:
             self.bar.update(1)
         else:
             print(f"iter {row['iter'] + 1}/{self.total}  cost {row['cost']:.6g}  best {best:.6g}  "
-                  f"|grad| {row['grad_norm']:.3g}  diverged {row['diverged_frac']:.0%}  "
+                  f"|grad| {row.get('grad_norm', float('nan')):.3g}  diverged {row['diverged_frac']:.0%}  "
                   f"({now - self.t_last:.1f} s)", file=sys.stderr, flush=True)
         self.t_last = now
 
@@ -283,54 +297,6 @@ class Progress:
 # ----------------------------------------------------------------------------------------------
 # checkpoint
 # ----------------------------------------------------------------------------------------------
-
-
-def _np_tree(tree: Any) -> Any:
-    import jax
-
-    return jax.tree.map(np.asarray, tree)
-
-
-def state_to_payload(state: Any) -> dict[str, Any]:
-    """A TuneState with every array as numpy; the optax state as its list of leaves (rebuilt on
-    load from a fresh ``opt.init``, so the pickle holds no optax classes)."""
-    import jax
-
-    return {
-        "it": int(state.it),
-        "u": _np_tree(state.u),
-        "opt_leaves": [np.asarray(x) for x in jax.tree.leaves(state.opt_state)],
-        "best_u": _np_tree(state.best_u),
-        "best_cost": float(state.best_cost),
-        "stale": int(state.stale),
-        "history": [dict(r) for r in state.history],
-    }
-
-
-def state_from_payload(d: dict[str, Any], opt: Any) -> Any:
-    import jax
-    import jax.numpy as jnp
-
-    from jaxdsc.tune import TuneState
-
-    u = {k: jnp.asarray(v) for k, v in d["u"].items()}
-    template = opt.init(u)
-    leaves_t, treedef = jax.tree.flatten(template)
-    leaves = d["opt_leaves"]
-    if len(leaves) != len(leaves_t) or any(
-        np.shape(a) != np.shape(b) or np.asarray(a).dtype != np.asarray(b).dtype for a, b in zip(leaves, leaves_t,
-                                                                                                  strict=True)
-    ):
-        raise SettingsError("the checkpoint's optimiser state does not fit this optimiser (different optax?)")
-    return TuneState(
-        it=int(d["it"]),
-        u=u,
-        opt_state=jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves]),
-        best_u={k: jnp.asarray(v) for k, v in d["best_u"].items()},
-        best_cost=float(d["best_cost"]),
-        stale=int(d["stale"]),
-        history=[dict(r) for r in d["history"]],
-    )
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
@@ -516,7 +482,30 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
         # only when used, so checkpoints written before the option existed stay resumable
         **({"noise": args.noise, "noise_dt": args.noise_dt} if args.noise > 0 else {}),
         **({"init": _init_gains_dict(args.init)} if args.init is not None else {}),
+        **({"method": args.method, "method_options": _method_options(args)} if args.method != "adam" else {}),
+        **({"budget_s": args.budget_s} if args.budget_s is not None else {}),
+        **({"per_rule": True} if args.per_rule else {}),
     }
+
+
+def _method_options(args: argparse.Namespace) -> dict[str, Any]:
+    """Keyword arguments of tune.make_method for a non-Adam method."""
+    if args.method == "cmaes":
+        return {"sigma0": args.sigma0, "popsize": args.popsize, "seed": args.seed}
+    if args.method == "random":
+        return {"scale": args.sigma0, "seed": args.seed}
+    if args.objective not in ("mean", "log"):
+        raise SettingsError("--method lbfgs needs --objective mean or log (its line search needs a value)")
+    return {"objective": args.objective, "mode": args.mode}
+
+
+def _method(settings: dict[str, Any]) -> Any:
+    from jaxdsc import tune
+
+    if settings.get("method", "adam") == "adam":
+        opt = tune.make_optimizer(lr=settings["lr"], iters=settings["schedule_iters"], clip=settings["clip"])
+        return tune.Gradient(opt=opt, mode=settings["mode"], objective=settings["objective"])
+    return tune.make_method(settings["method"], **settings["method_options"])
 
 
 def _init_gains_dict(path: Path) -> dict[str, Any]:
@@ -595,35 +584,39 @@ def run(args: argparse.Namespace) -> int:
         if (out / GAINS_JSON).exists():  # a previous run's result must not pass for this one's
             (out / GAINS_JSON).unlink()
 
-    space = tune.GainSpace(names=tuple(settings["tune"]))
+    space = tune.GainSpace(names=tuple(settings["tune"]), per_rule=bool(settings.get("per_rule", False)))
     weights = tune.CostWeights(**settings["weights"])
     train_sc = _scenario(args.preset, args.dt, args.horizon, "training scenario", args.noise, args.noise_dt, args.seed)
     paper_gains = train_sc.gains
-    base_gains = paper_gains  # where the optimisation (and the baseline) starts
     if "init" in settings:
         try:
-            base_gains = tune.gains_from_dict(settings["init"], paper_gains)
+            train_sc = train_sc.replace(gains=tune.gains_from_dict(settings["init"], paper_gains))
         except ValueError as e:
             raise SettingsError(f"--init: {e}") from e
-        train_sc = train_sc.replace(gains=base_gains)
+    # where the optimisation (and the baseline) starts, with the tuned extras (rules, θ̂(0)) explicit
+    train_sc = space.explicit(train_sc)
+    base_gains = train_sc.gains
     try:
         u0 = space.to_unconstrained(base_gains)
+        method = _method(settings)
     except ValueError as e:
         raise SettingsError(str(e)) from e
-    opt = tune.make_optimizer(lr=args.lr, iters=settings["schedule_iters"], clip=CLIP)
 
     say(f"training batch: {args.batch} perturbed '{args.preset}' plants (seed {args.seed}), "
         f"horizon {args.horizon:g} s, dt {args.dt:g} s ({train_sc.config.steps} RK4 steps)")
     train = _sample(train_sc, args.batch, args.seed, "training batch")
 
     if ck is not None:
-        state = state_from_payload(ck["state"], opt)
+        try:
+            state = tune.state_from_payload(ck["state"], method)
+        except (ValueError, KeyError) as e:
+            raise SettingsError(f"--resume: the checkpoint's optimiser state does not fit ({e})") from e
         log_rows = list(ck["log"])[: state.it]
         meta = dict(ck["meta"])
         meta["sessions"] = list(meta.get("sessions", [])) + [{"start": session_start, "from_iter": state.it}]
         say(f"resuming {ck_path} at iteration {state.it} (best cost {state.best_cost:.6g})")
     else:
-        state = tune.init_state(space, base_gains, opt)
+        state = tune.init_state(space, base_gains, method)
         log_rows = []
         meta = {"started": session_start, "train_wall_s": 0.0, "sessions": [{"start": session_start, "from_iter": 0}]}
     out.mkdir(parents=True, exist_ok=True)
@@ -632,7 +625,6 @@ def run(args: argparse.Namespace) -> int:
     session_it0 = state.it
     t_session = time.perf_counter()
     wall0 = float(meta["train_wall_s"])
-    evaluated = {"u": state.u}  # the iterate whose cost the next row reports
     iter_walls: list[float] = []
     saved_it = [state.it]  # iterations held by the checkpoint on disk
 
@@ -640,12 +632,11 @@ def run(args: argparse.Namespace) -> int:
         now = time.perf_counter()
         iter_walls.append(now - t_iter[0])
         t_iter[0] = now
-        g = space.to_gains(evaluated["u"], base_gains)
-        evaluated["u"] = st.u
+        g = space.to_gains(st.last_eval, base_gains)  # the design whose cost the row reports
         meta["train_wall_s"] = wall0 + (now - t_session)
         log_rows.append(dict(row, best_cost=st.best_cost, stale=st.stale, wall_s=round(iter_walls[-1], 4),
-                             time=_now(), gains={n: np.asarray(getattr(g, n)).tolist() for n in space.names}))
-        save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": state_to_payload(st),
+                             time=_now(), gains=tune.design_dict(space, g)))
+        save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": tune.state_to_payload(st, method),
                                   "log": log_rows, "meta": meta})
         saved_it[0] = st.it
         write_log(out / LOG, log_rows)
@@ -653,17 +644,19 @@ def run(args: argparse.Namespace) -> int:
 
     if state.it == 0 and not log_rows:
         # a checkpoint before the first iteration, so that --resume works from the very start
-        save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": state_to_payload(state),
+        save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": tune.state_to_payload(state, method),
                                   "log": log_rows, "meta": meta})
     write_log(out / LOG, log_rows)
     if state.it < args.iters and state.stale < args.patience:
-        say(f"optimising {', '.join(space.names)} ({args.mode} mode), iterations {state.it + 1}..{args.iters}; "
-            "the first one includes compilation")
+        how = f"{args.mode} mode" if settings.get("method", "adam") in ("adam", "lbfgs") else "derivative-free"
+        say(f"optimising {', '.join(space.names)} (d = {space.size(u0)}) with {settings.get('method', 'adam')} "
+            f"({how}), iterations {state.it + 1}..{args.iters}"
+            + (f", budget {args.budget_s:g} s" if args.budget_s else "") + "; compiling first")
     progress = Progress(args.iters, state.it, args.quiet)
     t_iter = [time.perf_counter()]
     try:
-        state = tune.optimize(space, train, weights, args.iters, opt, state, patience=args.patience,
-                              mode=args.mode, callback=checkpoint, objective=args.objective)
+        state = tune.optimize(space, train, weights, args.iters, state=state, patience=args.patience,
+                              callback=checkpoint, method=method, budget_s=settings.get("budget_s"))
     except KeyboardInterrupt:
         progress.close()
         print(f"\ninterrupted; {ck_path} holds {saved_it[0]} iteration(s) — rerun with --resume to continue",
@@ -671,9 +664,9 @@ def run(args: argparse.Namespace) -> int:
         return 130
     progress.close()
     # the final state (again, with this session in its metadata; a no-op run also records itself)
-    save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": state_to_payload(state),
+    save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": tune.state_to_payload(state, method),
                               "log": log_rows, "meta": meta})
-    stopped = "patience" if state.stale >= args.patience else "iters"
+    stopped = ("patience" if state.stale >= args.patience else "iters" if state.it >= args.iters else "budget")
     n_iter = state.it
     session_iters = n_iter - session_it0
     if not state.history:
@@ -783,7 +776,9 @@ def run(args: argparse.Namespace) -> int:
     all_settings = dict(settings, iters=args.iters, eval_horizon=args.eval_horizon, eval_dt=args.eval_dt,
                         eval_batch=args.eval_batch, eval_seed=args.seed + HELDOUT_SEED_OFFSET,
                         baseline=args.baseline, uncertainty=_uncertainty_dict(), out=str(out),
-                        bounds={n: list(space.bound(n)) for n in space.names})
+                        bounds={n: list(space.bound(n)) if n in tune.DEFAULT_BOUNDS else
+                                (list(tune.RULE_WIDTH_BOUNDS) if n.startswith("rules") else None)
+                                for n in space.names})
     doc = {
         "format": FORMAT,
         "preset": args.preset,
@@ -795,7 +790,13 @@ def run(args: argparse.Namespace) -> int:
         "optimisation": {
             "iterations": n_iter, "stopped_by": stopped, "best_iter": best_iter,
             "best_train_cost": state.best_cost, "initial_train_cost": costs[0],
-            "final_grad_norm": state.history[-1]["grad_norm"],
+            "final_grad_norm": state.history[-1].get("grad_norm"),
+            "method": settings.get("method", "adam"), "method_options": settings.get("method_options", {}),
+            "d": space.size(u0), "budget_s": settings.get("budget_s"),
+            "wall_s_iterations": round(state.wall_s, 3), "compile_s": round(state.compile_s, 3),
+            "simulations": state.sims,
+            "wall_note": "wall_s_iterations is the time spent in iterations (what --budget-s limits); "
+                         "compile_s is the compilation before the first timed iteration of each session",
             "tuned_is": "the iterate with the lowest training batch cost seen (TuneState.best_u)",
         },
         "costs": results,

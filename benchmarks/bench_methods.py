@@ -1,0 +1,378 @@
+"""Gradient vs derivative-free tuning at equal wall time, along the design-space ladder (issue #13).
+
+Every run tunes one rung of ``tune.LADDER`` (d = 10, 17, 45, 125 tuned scalars on yue2017) with
+one method (``tune.make_method``: adam, lbfgs, cmaes, random) and one hyper-parameter (Adam's lr,
+CMA-ES's sigma0, the (1+1)-ES scale), on one training draw (``--batch`` perturbed plants of seed
+``draw``, ``--horizon`` s at ``--dt``; CMA-ES and the ES are also seeded with the draw), for
+``--budget`` seconds of wall time in iterations (compilation excluded and recorded apart:
+``tune.optimize(..., budget_s=)``).  The best design is then evaluated on two independent held-out
+samples (``--heldout-n`` plants each, seeds 1000 and 2000, 50 s at the default step, default
+cost): mean cost, RMS z1 ÷ the paper gains' RMS z1 on the same plants, share with max|v| <= 25,
+p99 of max|v|.
+
+Each run is its own process pinned to one core (``taskset -c``), ``--jobs`` of them at a time;
+rows go to ``benchmarks/methods_runs.jsonl`` as they finish, and a rerun skips the runs already
+there (resumable).  ``report`` renders RESULTS.md's "methods" section and the figure
+``docs/figures/methods.png`` (best training cost vs wall time, median and IQR over draws).
+
+    python benchmarks/bench_methods.py run --rungs d10,d125 --methods adam,cmaes --grid \\
+        "adam:0.03,0.1,0.3;cmaes:0.2,0.5,1.0" --draws 0 --budget 60
+    python benchmarks/bench_methods.py report
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RUNS = HERE / "methods_runs.jsonl"
+PAPER_CACHE = HERE / "methods_paper.json"  # the paper gains' held-out metrics, per (n, seed)
+FIG = HERE.parent / "docs" / "figures" / "methods.png"
+HELDOUT_SEEDS = (1000, 2000)
+HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale"}
+LADDER_D = {"d10": 10, "d17": 17, "d45": 45, "d125": 125}  # d of each rung on yue2017
+DEFAULT_HYPER = {"adam": 0.1, "lbfgs": 1.0, "cmaes": 0.5, "random": 0.5}
+
+
+def key(spec: dict) -> str:
+    k = "|".join(str(spec[k]) for k in ("rung", "method", "hyper", "draw", "budget", "batch", "horizon", "dt",
+                                         "heldout_n", "objective"))
+    return k + (f"|w{spec['window']}" if spec.get("window") else "")
+
+
+def done_keys(path: Path = RUNS) -> set[str]:
+    if not path.exists():
+        return set()
+    return {json.loads(line)["key"] for line in path.read_text().splitlines() if line.strip()}
+
+
+# ----------------------------------------------------------------------------------------------
+# one run (in its own process)
+# ----------------------------------------------------------------------------------------------
+
+
+def heldout_metrics(space, u, sc, n: int, seed: int, paper_rms: np.ndarray | None) -> dict:  # noqa: ANN001
+    import jax.numpy as jnp
+
+    from jaxdsc import montecarlo, tune
+
+    w = tune.CostWeights()
+    batch = space.explicit(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(n), seed))
+    _, aux = tune.batch_cost(space)(u, batch, w)
+    j, rms, vmax = (np.asarray(aux[k], np.float64) for k in ("cost", "rms_z1", "max_v"))
+    div = np.asarray(aux["diverged"])
+    out = {"cost": float(np.mean(j)), "rms_z1": float(np.mean(rms)), "share_v25": float(np.mean((vmax <= 25) & ~div)),
+           "p99_max_v": float(np.percentile(np.where(div, np.inf, vmax), 99)), "diverged": int(div.sum())}
+    if paper_rms is not None:
+        out["rms_vs_paper"] = float(np.mean(rms) / np.mean(paper_rms))
+    return out, rms
+
+
+def paper_rms(ev, n: int, seed: int) -> np.ndarray:  # noqa: ANN001
+    """Per-plant RMS z1 of the paper's gains on a held-out sample (cached in PAPER_CACHE)."""
+    from jaxdsc import tune
+    from jaxdsc._io import atomic_write_text
+
+    cache = json.loads(PAPER_CACHE.read_text()) if PAPER_CACHE.exists() else {}
+    k = f"{n}|{seed}"
+    if k not in cache:
+        m, rms = heldout_metrics(tune.GainSpace(names=()), {}, ev, n, seed, None)
+        cache = json.loads(PAPER_CACHE.read_text()) if PAPER_CACHE.exists() else {}
+        cache[k] = dict(m, rms_each=rms.tolist())
+        atomic_write_text(PAPER_CACHE, json.dumps(cache) + "\n")
+    return np.asarray(cache[k]["rms_each"])
+
+
+def run_one(spec: dict) -> dict:
+    import jax.numpy as jnp
+
+    from jaxdsc import montecarlo, presets, scenario, tune
+
+    space = tune.GainSpace.ladder(spec["rung"])
+    sc = scenario.as_float(presets.yue2017(dt=spec["dt"], t_final=spec["horizon"]))
+    train = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(spec["batch"]), spec["draw"])
+    kw = {HYPER[spec["method"]]: spec["hyper"]}
+    if spec["method"] in ("cmaes", "random"):
+        kw["seed"] = spec["draw"]
+    if spec["method"] in ("adam", "lbfgs"):
+        kw["objective"] = spec["objective"]
+    if spec.get("window"):
+        kw["horizon"] = spec["window"]
+    method = tune.make_method(spec["method"], **kw)
+    st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
+                       budget_s=spec["budget"])
+    row = {"key": key(spec), **spec, "d": space.size(st.u), "iters": st.it, "compile_s": st.compile_s,
+           "wall_s": st.wall_s, "sims": st.sims, "best_cost": st.best_cost,
+           "curve": [[round(r["wall_s"], 3), r["best_cost"]] for r in st.history],
+           "cost_trace": [r["cost"] for r in st.history]}
+    # held-out: two independent samples at the default step over the full horizon
+    ev = scenario.as_float(presets.yue2017())
+    t0 = time.perf_counter()
+    row["heldout"] = {}
+    for seed in HELDOUT_SEEDS:
+        m, _ = heldout_metrics(space, st.best_u, ev, spec["heldout_n"], seed, paper_rms(ev, spec["heldout_n"], seed))
+        row["heldout"][str(seed)] = m
+    row["heldout_wall_s"] = time.perf_counter() - t0
+    row["best_u"] = {k: np.asarray(v).tolist() for k, v in st.best_u.items()}
+    return row
+
+
+# ----------------------------------------------------------------------------------------------
+# the driver
+# ----------------------------------------------------------------------------------------------
+
+
+def parse_grid(text: str) -> dict[str, list[float]]:
+    out = {}
+    for part in filter(None, text.split(";")):
+        m, vals = part.split(":")
+        out[m.strip()] = [float(v) for v in vals.split(",")]
+    return out
+
+
+def specs(args: argparse.Namespace) -> list[dict]:
+    grid = parse_grid(args.grid)
+    out = []
+    for rung, method, draw in itertools.product(args.rungs.split(","), args.methods.split(","),
+                                                [int(d) for d in args.draws.split(",")]):
+        for h in grid.get(method, [DEFAULT_HYPER[method]]):
+            out.append({"rung": rung, "method": method, "hyper": h, "draw": draw, "budget": args.budget,
+                        "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "heldout_n": args.heldout_n,
+                        "objective": args.objective, **({"window": args.window} if args.window else {})})
+    return out
+
+
+def cmd_run(args: argparse.Namespace) -> None:
+    todo = [s for s in specs(args) if key(s) not in done_keys()]
+    print(f"{len(todo)} run(s) to do", flush=True)
+    cores = [int(c) for c in args.cores.split(",")][: args.jobs]
+    running: dict[int, tuple[subprocess.Popen, dict]] = {}
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false")
+    while todo or running:
+        for core in cores:
+            if core not in running and todo:
+                spec = todo.pop(0)
+                p = subprocess.Popen(["taskset", "-c", str(core), sys.executable, __file__, "job", json.dumps(spec)],
+                                     stdout=subprocess.PIPE, env=env, text=True)
+                running[core] = (p, spec)
+        time.sleep(1.0)
+        for core, (p, spec) in list(running.items()):
+            if p.poll() is None:
+                continue
+            del running[core]
+            out = p.stdout.read()
+            if p.returncode != 0:
+                print(f"FAILED ({p.returncode}): {spec}", flush=True)
+                continue
+            row = json.loads(out.strip().splitlines()[-1])
+            with open(RUNS, "a") as f:  # one line per finished run; a rerun skips it
+                f.write(json.dumps(row) + "\n")
+            h = row["heldout"]
+            print(f"{spec['rung']} {spec['method']}({spec['hyper']}) draw {spec['draw']}: d={row['d']} "
+                  f"{row['iters']} it, best {row['best_cost']:.4g}, compile {row['compile_s']:.0f} s, "
+                  f"held-out {[round(v['cost'], 3) for v in h.values()]}", flush=True)
+
+
+def cmd_job(spec_json: str) -> None:
+    print(json.dumps(run_one(json.loads(spec_json))))
+
+
+# ----------------------------------------------------------------------------------------------
+# report
+# ----------------------------------------------------------------------------------------------
+
+
+def load(path: Path = RUNS) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def best_at(curve: list, t: float) -> float:
+    """Best training cost reached by wall time t (inf before the first iteration ends)."""
+    vals = [c for w, c in curve if w <= t]
+    return min(vals) if vals else float("inf")
+
+
+def time_to(curve: list, target: float) -> float:
+    for w, c in curve:
+        if c <= target:
+            return w
+    return float("inf")
+
+
+def label(r: dict) -> str:
+    """The method as a row label: gradient methods with their objective (tune.OBJECTIVES)."""
+    if r["method"] not in ("adam", "lbfgs"):
+        return r["method"]
+    return f"{r['method']}/{r['objective']}" + (f"/window {r['window']:g} s" if r.get("window") else "")
+
+
+def groups(rows: list[dict]) -> dict[tuple, list[dict]]:
+    out: dict[tuple, list[dict]] = {}
+    for r in rows:
+        out.setdefault((r["rung"], r["budget"], label(r), r["hyper"]), []).append(r)
+    return out
+
+
+def chosen(rows: list[dict]) -> dict[tuple, list[dict]]:
+    """Per (rung, budget, method): the hyper-parameter whose median final training cost is lowest
+    (the same selection rule for every method)."""
+    best: dict[tuple, tuple[float, list[dict]]] = {}
+    for (rung, budget, method, _), rs in groups(rows).items():
+        med = float(np.median([r["best_cost"] for r in rs]))
+        k = (rung, budget, method)
+        if k not in best or med < best[k][0] or (med == best[k][0] and len(rs) > len(best[k][1])):
+            best[k] = (med, rs)
+    return {k: v[1] for k, v in best.items()}
+
+
+def speedup(grad: list[dict], cma: list[dict]) -> tuple[float, float]:
+    """S = (time CMA-ES needs to reach its own final median cost) ÷ (the gradient's time to reach it),
+    on the median curves over draws; and the target."""
+    target = float(np.median([r["best_cost"] for r in cma]))
+    t_c = float(np.median([time_to(r["curve"], target) for r in cma]))
+    t_g = float(np.median([time_to(r["curve"], target) for r in grad]))
+    return (t_c / t_g if np.isfinite(t_g) and t_g > 0 else 0.0), target
+
+
+def _order(item: tuple) -> tuple:
+    k = item[0]
+    return (LADDER_D.get(k[0], 0),) + tuple(k[1:])
+
+
+def fmt(x: float) -> str:
+    return "—" if x is None or not np.isfinite(x) else (f"{x:.3g}" if abs(x) < 1e4 else f"{x:.2e}")
+
+
+def cmd_report(args: argparse.Namespace) -> None:
+    sys.path.insert(0, str(HERE))
+    from _results import machine, write_section
+
+    rows = load()
+    if not rows:
+        raise SystemExit(f"no runs in {RUNS}")
+    ch = chosen(rows)
+    lines = [
+        "## Methods: gradient vs CMA-ES at equal wall time (`bench_methods.py`)",
+        "",
+        f"{machine()}; each run one process pinned to one core (two at a time), float32.",
+        f"Training: {rows[0]['batch']} perturbed yue2017 plants per draw, {rows[0]['horizon']:g} s at dt "
+        f"{rows[0]['dt']:g} s, default cost; held-out: 2 samples × {rows[0]['heldout_n']} plants, 50 s at the "
+        "default step, default cost. Wall time counts iterations only; compile time is listed apart.",
+        "",
+        "### Hyper-parameter grid (median best training cost over draws at the end of the budget)",
+        "",
+        "| d | budget s | method | hyper | runs | median best train cost | median iters | median compile s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (_, budget, method, h), rs in sorted(groups(rows).items(), key=_order):
+        lines.append(f"| {rs[0]['d']} | {budget:g} | {method} | {HYPER[rs[0]['method']]}={h:g} | {len(rs)} | "
+                     f"{fmt(np.median([r['best_cost'] for r in rs]))} | {np.median([r['iters'] for r in rs]):.0f} | "
+                     f"{np.median([r['compile_s'] for r in rs]):.0f} |")
+    lines += ["", "### Chosen setting per method: training and held-out (medians over draws; IQR in brackets)", "",
+              "| d | budget s | method | runs | best train cost [IQR] | held-out cost (seed 1000 / 2000) | "
+              "RMS z1 ÷ paper | share max\\|v\\| ≤ 25 | p99 max\\|v\\| |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for (_, budget, method), rs in sorted(ch.items(), key=_order):
+        bc = [r["best_cost"] for r in rs]
+        q1, q3 = np.percentile(bc, [25, 75])
+
+        def med(field: str, rs: list = rs) -> str:
+            return " / ".join(fmt(np.median([r["heldout"][str(s)][field] for r in rs])) for s in HELDOUT_SEEDS)
+
+        lines.append(f"| {rs[0]['d']} | {budget:g} | {method} ({HYPER[rs[0]['method']]}={rs[0]['hyper']:g}) | {len(rs)} | "
+                     f"{fmt(np.median(bc))} [{fmt(q1)}, {fmt(q3)}] | {med('cost')} | {med('rms_vs_paper')} | "
+                     f"{med('share_v25')} | {med('p99_max_v')} |")
+    lines += ["", "### Headline S(d)", "",
+              "S(d) = wall time CMA-ES needs to reach its own final median training cost ÷ the gradient's (Adam's) "
+              "time to reach it (median curves over draws; 0 = the gradient never reached it within the budget). "
+              "Held-out ratio = gradient's median held-out mean cost ÷ CMA-ES's (both samples pooled).", "",
+              "| d | budget s | gradient variant | target (CMA-ES final median) | S(d) | held-out cost ratio grad/CMA-ES |",
+              "|---|---|---|---|---|---|"]
+    for rung, budget in sorted({(k[0], k[1]) for k in ch}, key=lambda k: (LADDER_D.get(k[0], 0), k[1])):
+        c = ch.get((rung, budget, "cmaes"))
+        grads = [rs for k, rs in ch.items() if k[:2] == (rung, budget) and rs[0]["method"] in ("adam", "lbfgs")]
+        if not grads or not c:
+            continue
+        g = min(grads, key=lambda rs: float(np.median([r["best_cost"] for r in rs])))  # the best gradient variant
+        s, target = speedup(g, c)
+
+        def pooled(rs: list) -> float:
+            return float(np.median([r["heldout"][str(sd)]["cost"] for r in rs for sd in HELDOUT_SEEDS]))
+
+        lines.append(f"| {g[0]['d']} | {budget:g} | {label(g[0])} | {fmt(target)} | {s:.2f} | "
+                     f"{pooled(g) / pooled(c):.2f} |")
+    lines += ["", f"Figure: `docs/figures/{FIG.name}` (best training cost vs wall time, median and IQR over draws)."]
+    write_section("methods", "\n".join(lines))
+    plot(ch)
+    print("\n".join(lines))
+
+
+def plot(ch: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = sorted({(k[0], k[1]) for k in ch}, key=lambda k: (int(k[0][1:]), k[1]))
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
+    for ax, (rung, budget) in zip(axes[0], keys, strict=True):
+        for (rung_, budget_, method), rs in sorted(ch.items()):
+            if (rung_, budget_) != (rung, budget):
+                continue
+            t = np.linspace(0, budget, 200)
+            c = np.array([[best_at(r["curve"], tt) for tt in t] for r in rs])
+            med = np.median(c, axis=0)
+            ax.plot(t, med, label=f"{method} ({HYPER[rs[0]['method']]}={rs[0]['hyper']:g})")
+            if len(rs) > 1:
+                ax.fill_between(t, np.percentile(c, 25, axis=0), np.percentile(c, 75, axis=0), alpha=0.2)
+        ax.set_yscale("log")
+        ax.set_title(f"d = {LADDER_D.get(rung, rung)}, budget {budget:g} s")
+        ax.set_xlabel("wall time in iterations (s)")
+        ax.set_ylabel("best training cost")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    FIG.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(FIG, dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--rungs", default="d10,d17,d45,d125")
+    r.add_argument("--methods", default="adam,cmaes")
+    r.add_argument("--grid", default="", help='hyper-parameter values, e.g. "adam:0.03,0.1;cmaes:0.5,1"')
+    r.add_argument("--draws", default="0,1,2")
+    r.add_argument("--budget", type=float, default=60.0)
+    r.add_argument("--batch", type=int, default=8)
+    r.add_argument("--horizon", type=float, default=5.0)
+    r.add_argument("--dt", type=float, default=5e-4)
+    r.add_argument("--heldout-n", type=int, default=64)
+    r.add_argument("--objective", default="log", help="gradient objective of adam/lbfgs (tune.OBJECTIVES)")
+    r.add_argument("--window", type=float, default=None,
+                   help="adam only: gradient over the first WINDOW s of the training horizon (tune.Gradient.horizon)")
+    r.add_argument("--jobs", type=int, default=2)
+    r.add_argument("--cores", default="0,1")
+    j = sub.add_parser("job")
+    j.add_argument("spec")
+    sub.add_parser("report")
+    args = ap.parse_args()
+    if args.cmd == "run":
+        cmd_run(args)
+    elif args.cmd == "job":
+        cmd_job(args.spec)
+    else:
+        cmd_report(args)
+
+
+if __name__ == "__main__":
+    main()

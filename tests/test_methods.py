@@ -1,0 +1,97 @@
+"""The tuning methods behind one entry point, tune.optimize(..., method=...) (issue #13): Adam,
+L-BFGS, CMA-ES and the (1+1)-ES on a tiny problem; the wall-clock budget with compilation
+excluded; resume == uninterrupted for every method (through the pickled payload, as the CLI does)."""
+
+from __future__ import annotations
+
+import pickle
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdsc
+from jaxdsc import montecarlo, scenario, tune
+
+SPACE = tune.GainSpace(names=("lam", "tau", "rules"))
+
+
+def _problem():
+    sc = scenario.as_float(jaxdsc.presets.yue2017(t_final=0.1, dt=1e-3, record_dt=0.01))
+    train = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(2), 0)
+    # the peak term off: the cost is then O(1) and smooth enough for a short run to improve it
+    return sc, train, scenario.as_float(tune.CostWeights(peak=0.0))
+
+
+METHODS = {
+    "adam": lambda: tune.make_method("adam", lr=0.05, iters=6),
+    "lbfgs": lambda: tune.make_method("lbfgs", objective="mean", linesearch_steps=4),
+    "cmaes": lambda: tune.make_method("cmaes", sigma0=0.3, popsize=4, seed=3),
+    "random": lambda: tune.make_method("random", scale=0.3, seed=3),
+}
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_method_improves_and_resume_equals_uninterrupted(name):
+    sc, train, w = _problem()
+    m = METHODS[name]()
+    full = tune.optimize(SPACE, train, w, 6, state=tune.init_state(SPACE, sc, m), patience=100, method=m)
+    costs = [r["cost"] for r in full.history]
+    assert len(costs) == 6 and all(np.isfinite(costs))
+    assert full.best_cost < costs[0]  # something better than the start was found
+    assert full.best_cost == min(costs) and full.history[-1]["best_cost"] == full.best_cost
+    assert full.compile_s > 0 and full.wall_s > 0
+    sims = [r["sims"] for r in full.history]
+    assert sims == sorted(sims) and full.sims == sims[-1] >= 6 * 2
+    # the best design reproduces its cost
+    assert float(tune.batch_cost(SPACE)(full.best_u, SPACE.explicit(train), w)[0]) == pytest.approx(full.best_cost,
+                                                                                                   rel=1e-5)
+    # interrupted after 3 iterations, saved, restored in a "new process" (pickle), continued
+    half = tune.optimize(SPACE, train, w, 3, state=tune.init_state(SPACE, sc, m), patience=100, method=m)
+    blob = pickle.dumps(tune.state_to_payload(half, m))
+    m2 = METHODS[name]()
+    resumed = tune.optimize(SPACE, train, w, 6, state=tune.state_from_payload(pickle.loads(blob), m2),
+                            patience=100, method=m2)
+    assert [r["cost"] for r in resumed.history] == costs
+    for k in full.best_u:
+        np.testing.assert_array_equal(np.asarray(resumed.best_u[k]), np.asarray(full.best_u[k]))
+    assert resumed.sims == full.sims
+
+
+def test_budget_stops_and_excludes_compilation():
+    sc, train, w = _problem()
+    m = tune.make_method("random", seed=0)
+    st = tune.optimize(SPACE, train, w, 1000, state=tune.init_state(SPACE, sc, m), method=m, budget_s=1e-9)
+    assert st.it == 1  # the budget is checked before each iteration
+    st2 = tune.optimize(SPACE, train, w, 10**6, state=st, method=m, budget_s=st.wall_s + 0.5, patience=10**6)
+    assert st2.it > 1 and 0.5 <= st2.wall_s - st.wall_s < 0.5 + 5 * max(r["wall_s"] for r in st2.history[:2])
+    with pytest.raises(ValueError, match="unknown method"):
+        tune.make_method("newton")
+
+
+def test_population_cost_equals_batch_cost_per_candidate():
+    sc, train, w = _problem()
+    train = SPACE.explicit(train)
+    u0 = tune.start_point(SPACE, sc)
+    cands = [jax.tree.map(lambda v, s=s: v + s, u0) for s in (0.0, 0.2, -0.3)]
+    U = jax.tree.map(lambda *v: jnp.stack(v), *cands)
+    jp, aux = tune.population_cost(SPACE)(U, train, w)
+    assert aux["cost"].shape == (3, 2)
+    for i, u in enumerate(cands):
+        assert float(jp[i]) == pytest.approx(float(tune.batch_cost(SPACE)(u, train, w)[0]), rel=1e-5)
+
+
+def test_unit_objective_averages_unit_directions():
+    sc, train, w = _problem()
+    u0 = tune.start_point(SPACE, sc)
+    _, g, _ = tune.batch_value_and_grad(SPACE, objective="unit")(u0, SPACE.explicit(train), w)
+    _, gm, _ = tune.batch_value_and_grad(SPACE)(u0, SPACE.explicit(train), w)
+    norm = float(optax_norm(g))
+    assert 0 < norm <= 1.0 + 1e-6
+    # the same direction as the mean gradient's when the samples agree closely (positive projection)
+    assert sum(float(jnp.vdot(g[k], gm[k])) for k in g) > 0
+
+
+def optax_norm(tree):
+    return jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree.leaves(tree)))

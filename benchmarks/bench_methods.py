@@ -201,6 +201,11 @@ def best_at(curve: list, t: float) -> float:
     return min(vals) if vals else float("inf")
 
 
+def final(r: dict) -> float:
+    """Best training cost reached within the run's budget (an iteration that ends after it does not count)."""
+    return best_at(r["curve"], r["budget"])
+
+
 def time_to(curve: list, target: float) -> float:
     for w, c in curve:
         if c <= target:
@@ -223,21 +228,25 @@ def groups(rows: list[dict]) -> dict[tuple, list[dict]]:
 
 
 def chosen(rows: list[dict]) -> dict[tuple, list[dict]]:
-    """Per (rung, budget, method): the hyper-parameter whose median final training cost is lowest
-    (the same selection rule for every method)."""
-    best: dict[tuple, tuple[float, list[dict]]] = {}
-    for (rung, budget, method, _), rs in groups(rows).items():
-        med = float(np.median([r["best_cost"] for r in rs]))
-        k = (rung, budget, method)
-        if k not in best or med < best[k][0] or (med == best[k][0] and len(rs) > len(best[k][1])):
-            best[k] = (med, rs)
-    return {k: v[1] for k, v in best.items()}
+    """Per (rung, budget, method): the hyper-parameter with the lowest training cost on the grid's draw
+    (the smallest draw index every value was run on), with all its draws: the same selection rule
+    for every method, and not biased by how many draws a value has."""
+    by: dict[tuple, dict[float, list[dict]]] = {}
+    for (rung, budget, method, h), rs in groups(rows).items():
+        by.setdefault((rung, budget, method), {})[h] = rs
+    out = {}
+    for k, hs in by.items():
+        draw = min(min(r["draw"] for r in rs) for rs in hs.values())
+        on_grid = {h: [r for r in rs if r["draw"] == draw] for h, rs in hs.items()}
+        best = min((h for h in on_grid if on_grid[h]), key=lambda h: final(on_grid[h][0]))
+        out[k] = hs[best]
+    return out
 
 
 def speedup(grad: list[dict], cma: list[dict]) -> tuple[float, float]:
     """S = (time CMA-ES needs to reach its own final median cost) ÷ (the gradient's time to reach it),
     on the median curves over draws; and the target."""
-    target = float(np.median([r["best_cost"] for r in cma]))
+    target = float(np.median([final(r) for r in cma]))
     t_c = float(np.median([time_to(r["curve"], target) for r in cma]))
     t_g = float(np.median([time_to(r["curve"], target) for r in grad]))
     return (t_c / t_g if np.isfinite(t_g) and t_g > 0 else 0.0), target
@@ -270,19 +279,22 @@ def cmd_report(args: argparse.Namespace) -> None:
         "",
         "### Hyper-parameter grid (median best training cost over draws at the end of the budget)",
         "",
-        "| d | budget s | method | hyper | runs | median best train cost | median iters | median compile s |",
+        "| d | budget s | method | hyper | runs | median best train cost within the budget | median iters | "
+        "median compile s |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for (_, budget, method, h), rs in sorted(groups(rows).items(), key=_order):
         lines.append(f"| {rs[0]['d']} | {budget:g} | {method} | {HYPER[rs[0]['method']]}={h:g} | {len(rs)} | "
-                     f"{fmt(np.median([r['best_cost'] for r in rs]))} | {np.median([r['iters'] for r in rs]):.0f} | "
+                     f"{fmt(np.median([final(r) for r in rs]))} | {np.median([r['iters'] for r in rs]):.0f} | "
                      f"{np.median([r['compile_s'] for r in rs]):.0f} |")
     lines += ["", "### Chosen setting per method: training and held-out (medians over draws; IQR in brackets)", "",
+              "The setting is the grid value with the lowest training cost on draw 0 (the same rule for every method).",
+              "",
               "| d | budget s | method | runs | best train cost [IQR] | held-out cost (seed 1000 / 2000) | "
               "RMS z1 ÷ paper | share max\\|v\\| ≤ 25 | p99 max\\|v\\| |",
               "|---|---|---|---|---|---|---|---|---|"]
     for (_, budget, method), rs in sorted(ch.items(), key=_order):
-        bc = [r["best_cost"] for r in rs]
+        bc = [final(r) for r in rs]
         q1, q3 = np.percentile(bc, [25, 75])
 
         def med(field: str, rs: list = rs) -> str:
@@ -294,22 +306,26 @@ def cmd_report(args: argparse.Namespace) -> None:
     lines += ["", "### Headline S(d)", "",
               "S(d) = wall time CMA-ES needs to reach its own final median training cost ÷ the gradient's (Adam's) "
               "time to reach it (median curves over draws; 0 = the gradient never reached it within the budget). "
+              "The next two columns turn it round: the time CMA-ES needs to reach the gradient's final median cost, "
+              "as a fraction of the gradient's own time to it (< 1: CMA-ES gets there sooner). "
               "Held-out ratio = gradient's median held-out mean cost ÷ CMA-ES's (both samples pooled).", "",
-              "| d | budget s | gradient variant | target (CMA-ES final median) | S(d) | held-out cost ratio grad/CMA-ES |",
-              "|---|---|---|---|---|---|"]
+              "| d | budget s | gradient variant | target (CMA-ES final median) | S(d) | gradient's final median | "
+              "CMA-ES time to it ÷ gradient's | held-out cost ratio grad/CMA-ES |",
+              "|---|---|---|---|---|---|---|---|"]
     for rung, budget in sorted({(k[0], k[1]) for k in ch}, key=lambda k: (LADDER_D.get(k[0], 0), k[1])):
         c = ch.get((rung, budget, "cmaes"))
         grads = [rs for k, rs in ch.items() if k[:2] == (rung, budget) and rs[0]["method"] in ("adam", "lbfgs")]
         if not grads or not c:
             continue
-        g = min(grads, key=lambda rs: float(np.median([r["best_cost"] for r in rs])))  # the best gradient variant
+        g = min(grads, key=lambda rs: float(np.median([final(r) for r in rs])))  # the best gradient variant
         s, target = speedup(g, c)
+        back, g_target = speedup(c, g)  # the other way round: CMA-ES's time to the gradient's final median
 
         def pooled(rs: list) -> float:
             return float(np.median([r["heldout"][str(sd)]["cost"] for r in rs for sd in HELDOUT_SEEDS]))
 
-        lines.append(f"| {g[0]['d']} | {budget:g} | {label(g[0])} | {fmt(target)} | {s:.2f} | "
-                     f"{pooled(g) / pooled(c):.2f} |")
+        lines.append(f"| {g[0]['d']} | {budget:g} | {label(g[0])} | {fmt(target)} | {s:.2f} | {fmt(g_target)} | "
+                     f"{1 / back if back > 0 else float('inf'):.3g} | {pooled(g) / pooled(c):.2f} |")
     lines += ["", f"Figure: `docs/figures/{FIG.name}` (best training cost vs wall time, median and IQR over draws)."]
     write_section("methods", "\n".join(lines))
     plot(ch)
@@ -331,9 +347,10 @@ def plot(ch: dict) -> None:
             t = np.linspace(0, budget, 200)
             c = np.array([[best_at(r["curve"], tt) for tt in t] for r in rs])
             med = np.median(c, axis=0)
-            ax.plot(t, med, label=f"{method} ({HYPER[rs[0]['method']]}={rs[0]['hyper']:g})")
+            (line,) = ax.plot(t, med, label=f"{method} ({HYPER[rs[0]['method']]}={rs[0]['hyper']:g})")
             if len(rs) > 1:
-                ax.fill_between(t, np.percentile(c, 25, axis=0), np.percentile(c, 75, axis=0), alpha=0.2)
+                ax.fill_between(t, np.percentile(c, 25, axis=0), np.percentile(c, 75, axis=0), alpha=0.2,
+                                color=line.get_color())
         ax.set_yscale("log")
         ax.set_title(f"d = {LADDER_D.get(rung, rung)}, budget {budget:g} s")
         ax.set_xlabel("wall time in iterations (s)")

@@ -32,7 +32,10 @@ METHODS = {
 }
 
 
-@pytest.mark.parametrize("name", list(METHODS))
+SLOW = pytest.mark.slow  # gradient methods compile a reverse-mode step (and L-BFGS a line search): minutes
+
+
+@pytest.mark.parametrize("name", [pytest.param("adam", marks=SLOW), pytest.param("lbfgs", marks=SLOW), "cmaes", "random"])
 def test_method_improves_and_resume_equals_uninterrupted(name):
     sc, train, w = _problem()
     m = METHODS[name]()
@@ -82,6 +85,7 @@ def test_population_cost_equals_batch_cost_per_candidate():
         assert float(jp[i]) == pytest.approx(float(tune.batch_cost(SPACE)(u, train, w)[0]), rel=1e-5)
 
 
+@SLOW
 def test_unit_objective_averages_unit_directions():
     sc, train, w = _problem()
     u0 = tune.start_point(SPACE, sc)

@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the paper's example (preset yue2017) and write Figures 1-7 and statistics",
         description=(
             "Run the paper's simulation example (preset 'yue2017': eq. (74)-(75) with the c-hat "
-            "projection of SPEC S-8) and write into OUT: the seven figures fig1_tracking ... fig7_phi "
+            "projection of S-8) and write into OUT: the seven figures fig1_tracking ... fig7_phi "
             "(with the paper's axis limits; data outside them are noted in the figure), overview.<fmt> "
             "(all panels), stats.md (Markdown table: RMS z1 on [0, T] and [transient, T], max |z1| on "
             "[transient, T], extremes of v, phi(v) and c-hat) and stats.json (the same numbers plus the "
@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="start of the 'after the transient' statistics window in seconds (default: T/2, "
                           "i.e. 25 s for the paper's 50 s)")
     rep.add_argument("--literal", action="store_true",
-                     help="the literal printed design without the c-hat projection (it diverges, SPEC S-8; the "
+                     help="the literal printed design without the c-hat projection (it diverges, S-8; the "
                           "figures then mark the divergence time)")
     rep.add_argument("--formats", type=_formats, default=["png"], metavar="FMT[,FMT...]",
                      help="comma-separated figure formats, e.g. png,pdf (any Matplotlib format: png, pdf, svg, ...)")

@@ -2,7 +2,7 @@
 
 In the batch-last layout every per-trajectory quantity is a (B,) row; a ``jnp.sum(x, axis=0)``
 over 2-7 rows is a separate reduce kernel on XLA:CPU, while the unrolled ``x[0] + x[1] + ...``
-fuses with its neighbours into one loop (PERF_NOTES 5: fewer, larger fusions).
+fuses with its neighbours into one loop (fewer, larger fusions run faster on XLA:CPU).
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ integrated with the plant, so every read is O(1) (S-9, S-13.6).
 
 Layout: ``buf`` has shape (n_signals, L, *batch); node ``i`` (time ``i h``) lives in column
 ``i mod L``.  Trailing batch axes (the simulator's batch-last layout) are supported throughout.
-Per PERF_NOTES, a step *writes* the current node first and reads afterwards so that XLA can
+A step *writes* the current node first and reads afterwards so that XLA can
 update the buffer in place.  Columns for negative node indices hold the prescribed history.
 """
 
@@ -105,7 +105,7 @@ def write_gather(buf: Array, k: Array, sample: Array, j: Array, w: Array) -> tup
     Values equal :func:`write` followed by interpolated reads; cotangents flow to ``buf``,
     ``sample`` and ``w``.
 
-    Custom VJP (PERF_NOTES 8) for reverse mode through ``lax.scan``: the default transpose of
+    Custom VJP for reverse mode through ``lax.scan``: the default transpose of
     the in-place write plus gathers makes XLA copy the buffer-sized cotangent every backward
     step (a read of the written column and an update of the same buffer in one step cannot be
     ordered).  Here each backward step only *writes* the cotangent buffer, then *reads* one

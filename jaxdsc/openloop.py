@@ -5,7 +5,7 @@
 
 with ``phi(t)`` supplied by the caller in place of the hysteresis output phi(v(t)), discrete delayed samples
 ``xd_j = x_{s_j}(t - d_j(t))`` and distributed-delay integrals ``I_k = int_{t-D_k(t)}^{t} m_k(x(s)) ds``
-(see :mod:`jaxdsc.plants`).  The numerics are those of the closed-loop simulator (:mod:`jaxdsc.sim`, SPEC S-9):
+(see :mod:`jaxdsc.plants`).  The numerics are those of the closed-loop simulator (:mod:`jaxdsc.sim`, S-9):
 
 * fixed-step classical RK4 at step ``dt``;
 * the delayed signals (the delayed state components, then the cumulative integrals) live in a ring buffer
@@ -127,7 +127,7 @@ def simulate_open_loop(
         k, x, F, buf = carry
         t = k.astype(dtype) * h
         node = plants.buffered_signals(plant, x, F)
-        buf = delay.write(buf, k, node)  # write first, then read (PERF_NOTES 1)
+        buf = delay.write(buf, k, node)  # write first, then read (in place, no copy)
         k1 = deriv(t, 0.0, k, buf, node, x, F)
         k2 = deriv(t + 0.5 * h, 0.5, k, buf, node, x + 0.5 * h * k1[0], F + 0.5 * h * k1[1])
         k3 = deriv(t + 0.5 * h, 0.5, k, buf, node, x + 0.5 * h * k2[0], F + 0.5 * h * k2[1])

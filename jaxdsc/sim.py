@@ -2,7 +2,7 @@
 
 One step (fixed-step explicit RK4, step h):
 
-1. write the node sample of the delayed signals into the ring buffer (write first, PERF_NOTES);
+1. write the node sample of the delayed signals into the ring buffer (write first: XLA then updates it in place);
 2. at each RK stage (t_k, t_k + h/2, t_k + h/2, t_k + h): read the delayed values at the stage
    time, evaluate the controller (observer states -> z_i, filters, v), the hysteresis
    φ = c v + H(u_k, v_k -> v) exactly (S-2), the plant, observer and adaptive derivatives;
@@ -262,12 +262,12 @@ def _read_stages(
     """Write node k, then read the delayed signals at the three distinct stage times at once.
 
     Returns the updated buffer and, per stage time, (inside, w_in, past) for :func:`delay.combine`.
-    ``buffer_vjp`` selects the custom-VJP buffer op (reverse mode; PERF_NOTES 8) — it has no JVP
+    ``buffer_vjp`` selects the custom-VJP buffer op (reverse mode) — it has no JVP
     rule, so forward-mode differentiation uses the plain one.
     """
     locs, j, w = _stage_positions(sc, k, t, buf.shape[1])
     op = delay.write_gather if buffer_vjp else delay.write_gather_ad
-    buf, past = op(buf, k, node_sig, j, w)  # write first, then read (PERF_NOTES 1)
+    buf, past = op(buf, k, node_sig, j, w)  # write first, then read (in place, no copy)
     return buf, [(lc[0], lc[1], past[i]) for i, lc in enumerate(locs)]
 
 

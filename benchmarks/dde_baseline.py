@@ -1,7 +1,7 @@
 """The open-loop plant (74) for an established DDE solver (JiTCDDE) and for ``jaxdsc.openloop``.
 
 Open loop = plant (74) of the example with its discrete delays d_11, d_12 and distributed delays d_21, d_22
-(SPEC S-7.1, S-7.2), driven by a fixed smooth input in place of the hysteresis output φ(v(t)):
+(S-7.1, S-7.2), driven by a fixed smooth input in place of the hysteresis output φ(v(t)):
 
     φ(t) = 1 + sin t + 0.5 sin(3.1 t)                                  (:data:`INPUT`)
 

@@ -1,6 +1,6 @@
 """What a researcher writes instead of jaxdsc: the ``yue2017`` closed loop in plain NumPy.
 
-A straight port of the closed loop that ``jaxdsc.sim.step`` integrates (SPEC S-7, S-9), written the
+A straight port of the closed loop that ``jaxdsc.sim.step`` integrates (S-7, S-9), written the
 way one would port it from MATLAB, in two flavours:
 
 * :func:`simulate_scalar` — one trajectory, Python floats and ``math`` only (state as a list of 25

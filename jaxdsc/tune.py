@@ -544,8 +544,26 @@ def _nb(batch: Scenario) -> int:
     return int(batch.x0.shape[0])
 
 
+class _JittedStep:
+    """Shared by the gradient methods: an optax state, one jitted step function ``_f(space)`` of
+    (u, opt_state, train, w) -> (J, aux, grad, u_next, opt_state), compiled in :meth:`warmup`, and
+    the state saved as its list of leaves."""
+
+    def init(self, u: dict[str, Array]) -> Any:
+        return self.opt.init(u)
+
+    def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
+        _warm(self._f(space), u, opt_state, train, w)
+
+    def payload(self, opt_state: Any) -> Any:
+        return [np.asarray(x) for x in jax.tree.leaves(opt_state)]
+
+    def restore(self, data: Any, u: dict[str, Array]) -> Any:
+        return _restore_leaves(self.init(u), data)
+
+
 @dataclasses.dataclass(frozen=True)
-class Gradient:
+class Gradient(_JittedStep):
     """A first-order optax method on the batch gradient (:func:`batch_value_and_grad`): one
     value-and-gradient of the batch per iteration.  ``opt``: any optax transformation (default
     :func:`make_optimizer`: Adam, global clip, warmup-cosine); ``mode``, ``objective``: see
@@ -560,14 +578,11 @@ class Gradient:
     horizon: float | None = None
     name: str = "adam"
 
-    def init(self, u: dict[str, Array]) -> Any:
-        return self.opt.init(u)
-
     def _f(self, space: GainSpace) -> Callable:
         return _gradient_step(space, self)
 
     def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
-        _warm(self._f(space), u, opt_state, train, w)
+        super().warmup(space, u, opt_state, train, w)
         if self.horizon is not None:
             jax.block_until_ready(batch_cost(space)(u, train, w))
 
@@ -592,11 +607,6 @@ class Gradient:
         scenario_validate_config(short.config)
         return short
 
-    def payload(self, opt_state: Any) -> Any:
-        return [np.asarray(x) for x in jax.tree.leaves(opt_state)]
-
-    def restore(self, data: Any, u: dict[str, Array]) -> Any:
-        return _restore_leaves(self.init(u), data)
 
 
 @functools.lru_cache(maxsize=16)
@@ -645,7 +655,7 @@ def _lbfgs_step(space: GainSpace, method: LBFGS) -> Callable:
 
 
 @dataclasses.dataclass(frozen=True)
-class LBFGS:
+class LBFGS(_JittedStep):
     """L-BFGS (``optax.lbfgs``, ``memory`` pairs) on the deterministic training batch, with a
     backtracking (Armijo) line search that needs only batch costs (forward simulations, at most
     ``linesearch_steps`` per iteration).  ``objective``: 'mean' (minimise mean J) or 'log'
@@ -668,14 +678,8 @@ class LBFGS:
                                                     max_learning_rate=self.max_step)
         return optax.lbfgs(memory_size=self.memory, linesearch=ls)
 
-    def init(self, u: dict[str, Array]) -> Any:
-        return self.opt.init(u)
-
     def _f(self, space: GainSpace) -> Callable:
         return _lbfgs_step(space, self)
-
-    def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
-        _warm(self._f(space), u, opt_state, train, w)
 
     def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
         j, aux, grad, u_next, opt_state = self._f(space)(u, opt_state, train, w)
@@ -683,9 +687,6 @@ class LBFGS:
         return Step(u, float(j), u_next, opt_state, _nb(train) * (1 + n_ls),
                     dict(_row(aux), grad_norm=float(optax.tree.norm(grad)), linesearch_steps=n_ls,
                          step_size=float(optax.tree.get(opt_state, "learning_rate"))))
-
-    payload = Gradient.payload
-    restore = Gradient.restore
 
 
 class _Randn:

@@ -46,7 +46,8 @@ DEFAULT_HYPER = {"adam": 0.1, "lbfgs": 1.0, "cmaes": 0.5, "random": 0.5}
 def key(spec: dict) -> str:
     k = "|".join(str(spec[k]) for k in ("rung", "method", "hyper", "draw", "budget", "batch", "horizon", "dt",
                                          "heldout_n", "objective"))
-    return k + (f"|w{spec['window']}" if spec.get("window") else "")
+    return (k + (f"|w{spec['window']}" if spec.get("window") else "")
+            + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else ""))
 
 
 def done_keys(path: Path = RUNS) -> set[str]:
@@ -107,6 +108,8 @@ def run_one(spec: dict) -> dict:
         kw["objective"] = spec["objective"]
     if spec.get("window"):
         kw["horizon"] = spec["window"]
+    if spec.get("smooth"):
+        kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
     method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
@@ -141,13 +144,15 @@ def parse_grid(text: str) -> dict[str, list[float]]:
 
 def specs(args: argparse.Namespace) -> list[dict]:
     grid = parse_grid(args.grid)
+    smooth = [float(x) for x in args.smooth.split(",")] if args.smooth else None
     out = []
     for rung, method, draw in itertools.product(args.rungs.split(","), args.methods.split(","),
                                                 [int(d) for d in args.draws.split(",")]):
         for h in grid.get(method, [DEFAULT_HYPER[method]]):
             out.append({"rung": rung, "method": method, "hyper": h, "draw": draw, "budget": args.budget,
                         "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "heldout_n": args.heldout_n,
-                        "objective": args.objective, **({"window": args.window} if args.window else {})})
+                        "objective": args.objective, **({"window": args.window} if args.window else {}),
+                        **({"smooth": smooth} if smooth else {})})
     return out
 
 
@@ -217,7 +222,8 @@ def label(r: dict) -> str:
     """The method as a row label: gradient methods with their objective (tune.OBJECTIVES)."""
     if r["method"] not in ("adam", "lbfgs"):
         return r["method"]
-    return f"{r['method']}/{r['objective']}" + (f"/window {r['window']:g} s" if r.get("window") else "")
+    return (f"{r['method']}/{r['objective']}" + (f"/window {r['window']:g} s" if r.get("window") else "")
+            + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else ""))
 
 
 def groups(rows: list[dict]) -> dict[tuple, list[dict]]:
@@ -276,6 +282,9 @@ def cmd_report(args: argparse.Namespace) -> None:
         f"Training: {rows[0]['batch']} perturbed yue2017 plants per draw, {rows[0]['horizon']:g} s at dt "
         f"{rows[0]['dt']:g} s, default cost; held-out: 2 samples × {rows[0]['heldout_n']} plants, 50 s at the "
         "default step, default cost. Wall time counts iterations only; compile time is listed apart.",
+        "Rows `adam/.../smooth VDOT,CHAT` take the gradient on the smoothed training surrogate "
+        "(`tune.Gradient(smooth_vdot=VDOT, smooth_chat=CHAT)`, docs/methods.md); their costs are the exact model's, "
+        "from one extra forward pass per iteration inside the budget.",
         "",
         "### Hyper-parameter grid (median best training cost over draws at the end of the budget)",
         "",
@@ -377,6 +386,8 @@ def main() -> None:
     r.add_argument("--objective", default="log", help="gradient objective of adam/lbfgs (tune.OBJECTIVES)")
     r.add_argument("--window", type=float, default=None,
                    help="adam only: gradient over the first WINDOW s of the training horizon (tune.Gradient.horizon)")
+    r.add_argument("--smooth", default=None, metavar="VDOT,CHAT",
+                   help="adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--cores", default="0,1")
     j = sub.add_parser("job")

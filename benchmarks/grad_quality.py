@@ -11,7 +11,13 @@ At the paper's gains (the tuner's start), on the training problem of ``bench_met
    optimiser takes, against the first-order prediction and against 8 random unit directions (the
    best of them per η: what a derivative-free search with 8 samples finds at that radius).
 
+With ``--smooth VDOT,CHAT`` the gradient is taken on the smoothed training surrogate
+(``SimConfig.smooth_vdot`` / ``smooth_chat``, what ``tune.Gradient(smooth_vdot=..., smooth_chat=...)``
+trains on): the FD table then compares the surrogate's AD with FD of the surrogate *and* of the
+exact cost, and the slices evaluate the exact cost along the surrogate's gradient.
+
     python benchmarks/grad_quality.py --rungs d10,d125
+    python benchmarks/grad_quality.py --rungs d10 --smooth 300,0.05
 """
 
 from __future__ import annotations
@@ -28,7 +34,15 @@ OUT = HERE / "grad_quality.json"
 ETAS = (1e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0)
 
 
-def fd_table(rung: str) -> list[dict]:
+def _key(rung: str, smooth: tuple[float, float]) -> str:
+    return rung if smooth == (0.0, 0.0) else f"{rung}, smooth {smooth[0]:g},{smooth[1]:g}"
+
+
+def _smoothed(sc, smooth: tuple[float, float]):
+    return sc.with_config(smooth_vdot=smooth[0], smooth_chat=smooth[1])
+
+
+def fd_table(rung: str, smooth: tuple[float, float] = (0.0, 0.0)) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
@@ -40,7 +54,8 @@ def fd_table(rung: str) -> list[dict]:
         one = space.explicit(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(1), 0))
         w = scenario.as_float(tune.CostWeights())
         u0 = tune.start_point(space, jax.tree.map(lambda x: x[0], one))
-        _, g, _ = tune.batch_value_and_grad(space)(u0, one, w)
+        surr = _smoothed(one, smooth)
+        _, g, _ = tune.batch_value_and_grad(space)(u0, surr, w)
         cost = tune.batch_cost(space)
         k = "lam"
         base = np.asarray(u0[k])
@@ -50,13 +65,20 @@ def fd_table(rung: str) -> list[dict]:
             eps = rel * max(1.0, abs(float(base[0])))
             e = np.zeros_like(base)
             e[0] = eps
-            fd = (float(cost(dict(u0, **{k: jnp.asarray(base + e)}), one, w)[0])
-                  - float(cost(dict(u0, **{k: jnp.asarray(base - e)}), one, w)[0])) / (2 * eps)
-            rows.append({"rel_step": rel, "fd": fd, "ad": ad, "rel_err": abs(fd - ad) / max(abs(ad), 1e-300)})
+            def fd(batch, e=e, eps=eps):
+                return (float(cost(dict(u0, **{k: jnp.asarray(base + e)}), batch, w)[0])
+                        - float(cost(dict(u0, **{k: jnp.asarray(base - e)}), batch, w)[0])) / (2 * eps)
+
+            row = {"rel_step": rel, "fd": fd(surr), "ad": ad}
+            row["rel_err"] = abs(row["fd"] - ad) / max(abs(ad), 1e-300)
+            if smooth != (0.0, 0.0):
+                row["fd_exact"] = fd(one)
+                row["rel_err_exact"] = abs(row["fd_exact"] - ad) / max(abs(ad), 1e-300)
+            rows.append(row)
         return rows
 
 
-def slices(rung: str) -> dict:
+def slices(rung: str, smooth: tuple[float, float] = (0.0, 0.0)) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -69,13 +91,15 @@ def slices(rung: str) -> dict:
     u0 = tune.start_point(space, jax.tree.map(lambda x: x[0], train))
     flat0, unravel = jax.flatten_util.ravel_pytree(u0)
     vg = tune.batch_value_and_grad(space, objective="log")
-    j0, g, aux = vg(u0, train, w)
+    surr = _smoothed(train, smooth)
+    j0, g, aux = vg(u0, surr, w)
+    j0, aux = tune.batch_cost(space)(u0, train, w)  # the exact start (== the above without smoothing)
     gf = np.asarray(jax.flatten_util.ravel_pytree(g)[0], np.float64)
     gnorm = float(np.linalg.norm(gf))
     # per-plant gradients of log J: one-plant batches
     cos = []
     for b in range(8):
-        one = jax.tree.map(lambda x, b=b: x[b:b + 1], train)
+        one = jax.tree.map(lambda x, b=b: x[b:b + 1], surr)
         _, gb, _ = vg(u0, one, w)
         v = np.asarray(jax.flatten_util.ravel_pytree(gb)[0], np.float64)
         cos.append(float(v @ gf / max(np.linalg.norm(v) * gnorm, 1e-300)))
@@ -102,10 +126,19 @@ def report(res: dict) -> str:
              "Training problem of `bench_methods.py` (8 plants, 5 s, dt 5e-4, default cost), at the paper's gains.", ""]
     for rung, r in res.items():
         s = r["slices"]
-        lines += [f"### {rung} (d = {s['d']})", "",
-                  "Central differences of dJ/du(λ1) on one plant over the full 5 s, float64:", "",
-                  "| relative step | FD | AD | relative error |", "|---|---|---|---|"]
-        lines += [f"| {x['rel_step']:.0e} | {x['fd']:.6g} | {x['ad']:.6g} | {x['rel_err']:.2e} |" for x in r["fd"]]
+        lines += [f"### {rung} (d = {s['d']})", ""]
+        if "fd_exact" in r["fd"][0]:
+            lines += ["The gradient is the smoothed surrogate's (`smooth_vdot`, `smooth_chat` = "
+                      f"{rung.split('smooth ')[1]}); the slices below evaluate the *exact* cost.", "",
+                      "Central differences of dJ/du(λ1) on one plant over the full 5 s, float64:", "",
+                      "| relative step | FD (surrogate) | AD (surrogate) | relative error | FD (exact) | "
+                      "surrogate AD vs exact FD |", "|---|---|---|---|---|---|"]
+            lines += [f"| {x['rel_step']:.0e} | {x['fd']:.6g} | {x['ad']:.6g} | {x['rel_err']:.2e} | "
+                      f"{x['fd_exact']:.6g} | {x['rel_err_exact']:.2e} |" for x in r["fd"]]
+        else:
+            lines += ["Central differences of dJ/du(λ1) on one plant over the full 5 s, float64:", "",
+                      "| relative step | FD | AD | relative error |", "|---|---|---|---|"]
+            lines += [f"| {x['rel_step']:.0e} | {x['fd']:.6g} | {x['ad']:.6g} | {x['rel_err']:.2e} |" for x in r["fd"]]
         c = np.asarray(s["cos_plant_vs_mean"])
         lines += ["", f"Per-plant gradient of log J vs the batch mean: cosine median {np.median(c):.2f}, "
                   f"min {c.min():.2f}, max {c.max():.2f}; |∇ mean log J| = {s['grad_norm_logJ']:.3g}.", "",
@@ -121,12 +154,15 @@ def report(res: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rungs", default="d10,d125")
+    ap.add_argument("--smooth", default="0,0", help="VDOT,CHAT: smoothing widths of the surrogate (0,0: exact)")
+    ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
+    smooth = tuple(float(x) for x in args.smooth.split(","))
     res = json.loads(OUT.read_text()) if OUT.exists() else {}
-    for rung in args.rungs.split(","):
-        res[rung] = {"fd": fd_table(rung), "slices": slices(rung)}
+    for rung in [] if args.report_only else args.rungs.split(","):
+        res[_key(rung, smooth)] = {"fd": fd_table(rung, smooth), "slices": slices(rung, smooth)}
         OUT.write_text(json.dumps(res, indent=1) + "\n")
-        print(f"{rung} done", flush=True)
+        print(f"{_key(rung, smooth)} done", flush=True)
     sys.path.insert(0, str(HERE))
     from _results import machine, write_section
 

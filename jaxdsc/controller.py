@@ -179,14 +179,25 @@ def control(
     return v, aux
 
 
-def c_hat_rhs(gains: Gains, a: Array, c_hat: Array, c0: Array, v: Array, projection: bool) -> Array:
+def c_hat_rhs(
+    gains: Gains, a: Array, c_hat: Array, c0: Array, v: Array, projection: bool, smooth: float = 0.0
+) -> Array:
     """dĉ/dt of (60), with the projection of S-8 when ``projection`` is set.
 
     ĉ̇ = -a ĉ v^2 - σ_2 (ĉ - ĉ_0), a = 16 ς ε ||P||^2 (:func:`c_law_gain`, computed once per
     run); projected: 0 if ĉ <= ĉ_min and the RHS < 0.
+
+    ``smooth`` = s > 0 (ĉ units, a training surrogate only): the gate 1[ĉ <= ĉ_min] becomes
+    sigmoid((ĉ_min - ĉ)/s), one half on the floor.  A loop resting on ĉ_min then dips below it
+    inside each RK4 step (by O(h |RHS|)) before the clamp lifts it back, where the exact gate
+    holds it there: a different discretisation of the same projected ODE (both tend to it as
+    h -> 0), not the exact model's limit as s -> 0.  Its point: the exact gate's gradient is
+    dominated by the resting loops (docs/methods.md, "Smoothing").
     """
     rhs = -a * c_hat * v * v - gains.sigma_c * (c_hat - c0)
-    if projection:
+    if projection and smooth > 0:
+        rhs = rhs - jax.nn.sigmoid((gains.c_min - c_hat) / smooth) * jnp.minimum(rhs, 0.0)
+    elif projection:
         rhs = jnp.where((c_hat <= gains.c_min) & (rhs < 0), jnp.zeros_like(rhs), rhs)
     return rhs
 
@@ -200,6 +211,7 @@ def derivatives(
     c0: Array,
     a: Array,
     projection: bool,
+    smooth: float = 0.0,
 ) -> ControllerState:
     """Time derivatives of every controller state: observer (15), filters (50), laws (60)-(61)."""
     z = aux.z
@@ -216,5 +228,5 @@ def derivatives(
         beta=aux.psiz_sq * z1 * z1 - gains.sigma_beta * cs.beta,  # (60), A16
         eps=z1 * th[0] - gains.sigma_eps * cs.eps,  # (60)
         omega=z[1:] * th[1:] - gains.sigma_omega * cs.omega,  # (61), A17
-        c_hat=c_hat_rhs(gains, a, cs.c_hat, c0, v, projection),  # (60), S-8
+        c_hat=c_hat_rhs(gains, a, cs.c_hat, c0, v, projection, smooth),  # (60), S-8
     )

@@ -30,11 +30,19 @@ class Backlash:
     B1: Array
 
 
-def segment(u: Array, v_a: Array, v_b: Array, p: Backlash) -> Array:
-    """Exact u = phi - c v after a monotone stroke v_a -> v_b (S-2); shapes broadcast."""
+def segment(u: Array, v_a: Array, v_b: Array, p: Backlash, width: float = 0.0) -> Array:
+    """Exact u = phi - c v after a monotone stroke v_a -> v_b (S-2); shapes broadcast.
+
+    ``width`` > 0 (v units, a training surrogate only): |dv| -> sqrt(dv² + w²) - w and
+    sgn(dv) -> dv / sqrt(dv² + w²), which removes the kink of (12) at every reversal of v."""
     dv = v_b - v_a
-    one_minus_e = -jnp.expm1(-p.alpha * jnp.abs(dv))  # 1 - E, accurate for small |dv|
-    return u * (1.0 - one_minus_e) + jnp.sign(dv) * (p.B1 - p.c) / p.alpha * one_minus_e
+    if width > 0:
+        r = jnp.sqrt(dv * dv + width * width)
+        mag, sgn = r - width, dv / r
+    else:
+        mag, sgn = jnp.abs(dv), jnp.sign(dv)
+    one_minus_e = -jnp.expm1(-p.alpha * mag)  # 1 - E, accurate for small |dv|
+    return u * (1.0 - one_minus_e) + sgn * (p.B1 - p.c) / p.alpha * one_minus_e
 
 
 def output(u: Array, v: Array, p: Backlash) -> Array:

@@ -47,6 +47,13 @@ class SimConfig:
     noise_dt:    sample period (s) of the measurement noise (a multiple of ``dt``): each noise
                  sample is held for ``noise_dt`` (a sampled sensor); used only when the
                  scenario has ``noise`` (default 1 ms).
+    smooth_vdot: smoothing width (v units per s) of |dv/dt| in the backlash law (12):
+                 |v̇| -> sqrt(v̇² + s²) - s.  0 (default) is the exact model; > 0 is a training
+                 surrogate only (``tune.Gradient(smooth_vdot=...)``), never an evaluation.
+    smooth_chat: width (ĉ units) of a sigmoid gate in place of the ĉ projection's gate of S-8
+                 (``controller.c_hat_rhs``: one half on the floor, so it is another
+                 discretisation of the projection rather than the exact one as the width -> 0).
+                 0 (default) is exact; a training surrogate only, like ``smooth_vdot``.
     """
 
     dt: float = 2.5e-4
@@ -56,6 +63,8 @@ class SimConfig:
     divergence_bound: float = 1e6
     transient: float | None = None
     noise_dt: float = 1e-3
+    smooth_vdot: float = 0.0
+    smooth_chat: float = 0.0
 
     @property
     def noise_stride(self) -> int:
@@ -197,6 +206,10 @@ def validate_config(cfg: SimConfig) -> None:
         raise ValueError(f"noise_dt must be a finite number > 0 (got {nd!r})")
     if abs(cfg.noise_stride * cfg.dt - nd) > 1e-9 * max(1.0, nd):
         raise ValueError(f"noise_dt ({nd}) must be an integer multiple of dt ({cfg.dt})")
+    for name in ("smooth_vdot", "smooth_chat"):
+        val = getattr(cfg, name)
+        if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0 (got {val!r}; 0 = the exact model)")
     tr = cfg.transient_time
     if not (math.isfinite(tr) and 0 <= tr < cfg.t_final):
         raise ValueError(f"transient must be in [0, t_final) = [0, {cfg.t_final}) s (got {cfg.transient})")

@@ -235,12 +235,13 @@ def _derivative(
     integrals = F - sig[plant.n_disc :]  # ∫_{t-d}^{t} m = F(t) - F(t-d)
     y = x[0] if noise is None else x[0] + noise  # measured output
     v, aux = _control_at(sc, dyn, t, noise)
-    u = hysteresis.segment(u_ref, v_ref, v, p.hysteresis)  # exact backlash update, S-2
+    cfg = sc.config
+    u = hysteresis.segment(u_ref, v_ref, v, p.hysteresis, cfg.smooth_vdot * cfg.dt)  # backlash update, S-2
     phi = hysteresis.output(u, v, p.hysteresis)
     d = Dyn(
         x=_lead(plants.rhs(plant, p, x, phi, xd, integrals), plant.n, _batch(sc)),  # eq. (1) / (74)
         F=_lead(plant.m(p.coeffs, x), plant.n_dist, _batch(sc)),
-        ctrl=controller.derivatives(sc.gains, dyn.ctrl, aux, y, v, sc.init.c0, a, sc.config.projection),
+        ctrl=controller.derivatives(sc.gains, dyn.ctrl, aux, y, v, sc.init.c0, a, cfg.projection, cfg.smooth_chat),
     )
     return d, (v, aux, u)
 
@@ -391,7 +392,7 @@ def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Arra
     t = s.k.astype(dtype) * sc.config.dt
     dyn = s.dyn
     v, aux = _control_at(sc, dyn, t, measurement_noise(sc, s.k))
-    u = hysteresis.segment(s.u, s.v_prev, v, sc.params.hysteresis)
+    u = hysteresis.segment(s.u, s.v_prev, v, sc.params.hysteresis, sc.config.smooth_vdot * sc.config.dt)
     cs = dyn.ctrl
     allf = {
         "t": jnp.broadcast_to(t, s.diverged.shape),

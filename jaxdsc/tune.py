@@ -567,43 +567,56 @@ class Gradient(_JittedStep):
     """A first-order optax method on the batch gradient (:func:`batch_value_and_grad`): one
     value-and-gradient of the batch per iteration.  ``opt``: any optax transformation (default
     :func:`make_optimizer`: Adam, global clip, warmup-cosine); ``mode``, ``objective``: see
-    :func:`batch_value_and_grad`.  ``horizon``: a truncated training window (s): the gradient is
-    taken over the first ``horizon`` seconds of every training loop only (cheaper, and fewer kinks),
-    while the cost reported (and used for the best iterate) stays the full training horizon's,
-    from one forward pass."""
+    :func:`batch_value_and_grad`.  The gradient may be taken on a *surrogate* of the training
+    problem: ``horizon``, a truncated window (s) over the first ``horizon`` seconds of every loop
+    (cheaper, and fewer kinks), and ``smooth_vdot`` / ``smooth_chat``, smoothing widths of the
+    backlash reversals and the ĉ projection (:class:`jaxdsc.scenario.SimConfig`).  With a
+    surrogate, the cost reported (and used for the best iterate) stays the exact training cost,
+    from one extra forward pass per iteration."""
 
     opt: optax.GradientTransformation = dataclasses.field(default_factory=make_optimizer)
     mode: str = "reverse"
     objective: str = "mean"
     horizon: float | None = None
+    smooth_vdot: float = 0.0
+    smooth_chat: float = 0.0
     name: str = "adam"
+
+    @property
+    def exact(self) -> bool:
+        """Whether the gradient is taken on the training problem itself (no surrogate)."""
+        return self.horizon is None and self.smooth_vdot == 0 and self.smooth_chat == 0
 
     def _f(self, space: GainSpace) -> Callable:
         return _gradient_step(space, self)
 
     def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
         super().warmup(space, u, opt_state, train, w)
-        if self.horizon is not None:
+        if not self.exact:
             jax.block_until_ready(batch_cost(space)(u, train, w))
 
     def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
         j, aux, grad, u_next, opt_state = self._f(space)(u, opt_state, train, w)
         row = dict(_row(aux), grad_norm=float(optax.tree.norm(grad)))
         sims = _nb(train)
-        if self.horizon is not None:
-            row["window_cost"] = float(j)
+        if not self.exact:
+            row["surrogate_cost"] = float(j)
             j, aux = batch_cost(space)(u, train, w)
             row.update(_row(aux))
-            sims = _nb(train) * (1 + self.horizon / train.config.t_final)  # a window counts as its share
+            share = 1.0 if self.horizon is None else self.horizon / train.config.t_final
+            sims = _nb(train) * (1 + share)  # a window counts as its share of the horizon
         return Step(u, float(j), u_next, opt_state, sims, row)
 
-    def window(self, train: Scenario) -> Scenario:
-        """The training batch on the truncated window (``horizon``), validated."""
-        if self.horizon is None:
+    def surrogate(self, train: Scenario) -> Scenario:
+        """The training batch the gradient is taken on (``horizon``, smoothing), validated."""
+        if self.exact:
             return train
-        if not 0 < self.horizon <= train.config.t_final:
-            raise ValueError(f"Gradient.horizon must be in (0, t_final = {train.config.t_final}] s (got {self.horizon})")
-        short = train.with_config(t_final=float(self.horizon), transient=None)
+        t_final = train.config.t_final
+        if self.horizon is not None and not 0 < self.horizon <= t_final:
+            raise ValueError(f"Gradient.horizon must be in (0, t_final = {t_final}] s (got {self.horizon})")
+        short = train.with_config(t_final=float(self.horizon or t_final),
+                                  transient=None if self.horizon is not None else train.config.transient,
+                                  smooth_vdot=float(self.smooth_vdot), smooth_chat=float(self.smooth_chat))
         scenario_validate_config(short.config)
         return short
 
@@ -614,7 +627,7 @@ def _gradient_step(space: GainSpace, method: Gradient) -> Callable:
     vg = batch_value_and_grad(space, method.mode, method.objective)
 
     def f(u: dict, opt_state: Any, train: Scenario, w: CostWeights) -> tuple:
-        j, grad, aux = vg(u, method.window(train), w)
+        j, grad, aux = vg(u, method.surrogate(train), w)
         updates, opt_state = method.opt.update(grad, opt_state, u)
         return j, aux, grad, optax.apply_updates(u, updates), opt_state
 

@@ -98,28 +98,38 @@ def test_gains_dict_round_trip_with_rules():
     assert "rules" not in tune.gains_to_dict(sc.gains)  # None fields are left out
 
 
-def test_grad_of_rule_centres_widths_theta0_matches_central_differences_float64():
-    """d J / d u for the per-input rule base, θ̂(0) and per-rule γ, through the tape reverse mode
-    (batch_value_and_grad), against central differences; forward == reverse on the shared rule base.  Short horizon, so the
-    cost has few kinks; the step is small (1e-6) for the same reason."""
+def _fd_problem():
+    sc = scenario.as_float(_short(0.1))
+    sc = sc.replace(init=sc.init.replace(theta0=jnp.full((2, 7), 0.05)))
+    batch = scenario.as_float(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(2), seed=5))
+    return batch, scenario.as_float(tune.CostWeights(v_limit=20.0, peak=0.01))
+
+
+@pytest.mark.slow  # two more gradient compiles (~100 s); the reverse mode on the new leaves is checked below
+def test_forward_equals_reverse_on_the_rule_base_float64():
+    """Forward mode carries the new leaves too (on the shared rule base: 14 tangents)."""
     with jax.enable_x64(True):
-        sc = scenario.as_float(_short(0.1))
-        sc = sc.replace(init=sc.init.replace(theta0=jnp.full((2, 7), 0.05)))
-        batch = scenario.as_float(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(2), seed=5))
-        space = tune.GainSpace(names=("gamma", "rules_input", "theta0"), per_rule=True)
-        batch = space.explicit(batch)
-        w = scenario.as_float(tune.CostWeights(v_limit=20.0, peak=0.01))
-        u0 = tune.start_point(space, jax.tree.map(lambda x: x[0], batch))
-        j, g, _ = tune.batch_value_and_grad(space)(u0, batch, w)
-        # forward mode carries the new leaves too (on the shared rule base: 14 tangents, cheaper to compile)
+        batch, w = _fd_problem()
         shared = tune.GainSpace(names=("rules",))
         us = tune.start_point(shared, jax.tree.map(lambda x: x[0], batch))
-        sb = shared.explicit(batch.replace(gains=batch.gains.replace(rules=None)))
+        sb = shared.explicit(batch)
         _, gr, _ = tune.batch_value_and_grad(shared)(us, sb, w)
         _, gf, _ = tune.batch_value_and_grad(shared, "forward")(us, sb, w)
         for k in us:
             assert np.any(np.asarray(gr[k]) != 0)
             np.testing.assert_allclose(np.asarray(gf[k]), np.asarray(gr[k]), rtol=1e-7, atol=1e-10)
+
+
+def test_grad_of_rule_centres_widths_theta0_matches_central_differences_float64():
+    """d J / d u for the per-input rule base, θ̂(0) and per-rule γ, through the tape reverse mode
+    (batch_value_and_grad), against central differences.  Short horizon, so the cost has few
+    kinks; the step is small (1e-6) for the same reason."""
+    with jax.enable_x64(True):
+        batch, w = _fd_problem()
+        space = tune.GainSpace(names=("gamma", "rules_input", "theta0"), per_rule=True)
+        batch = space.explicit(batch)
+        u0 = tune.start_point(space, jax.tree.map(lambda x: x[0], batch))
+        j, g, _ = tune.batch_value_and_grad(space)(u0, batch, w)
         cost = tune.batch_cost(space)
         gmax = max(float(jnp.max(jnp.abs(v))) for v in g.values())
         eps = 1e-6

@@ -58,6 +58,7 @@ def test_grad_matches_central_differences_float64():
         assert checked >= 9 and abs(float(g["c_min"])) > 1e-6
 
 
+@pytest.mark.slow  # three gradient programs (~115 s on 2 cores); the tape and FD tests cover the default path
 def test_grad_of_vmap_equals_vmap_of_grad_and_forward_mode():
     """Per-sample gradients three ways in float64 on samples that differ: jax.grad of the vmapped
     cost, the batch-last reverse mode of batch_value_and_grad, and its forward mode (one pass with

@@ -26,10 +26,14 @@ def _problem():
 
 METHODS = {
     "adam": lambda: tune.make_method("adam", lr=0.05, iters=6),
-    "lbfgs": lambda: tune.make_method("lbfgs", objective="mean", linesearch_steps=4),
+    "lbfgs": lambda: tune.make_method("lbfgs", objective="mean", linesearch_steps=4, mode="forward"),
     "cmaes": lambda: tune.make_method("cmaes", sigma0=0.3, popsize=4, seed=3),
     "random": lambda: tune.make_method("random", scale=0.3, seed=3),
 }
+# L-BFGS in forward mode on two gains, the cheapest gradient program to compile (still ~70 s with
+# its line search, so in the slow set; Adam's resume == uninterrupted through the CLI is
+# tests/test_tuning_cli.py's)
+SPACES = {"lbfgs": tune.GainSpace(names=("lam", "tau"))}
 
 
 SLOW = pytest.mark.slow  # gradient methods compile a reverse-mode step (and L-BFGS a line search): minutes
@@ -38,8 +42,9 @@ SLOW = pytest.mark.slow  # gradient methods compile a reverse-mode step (and L-B
 @pytest.mark.parametrize("name", [pytest.param("adam", marks=SLOW), pytest.param("lbfgs", marks=SLOW), "cmaes", "random"])
 def test_method_improves_and_resume_equals_uninterrupted(name):
     sc, train, w = _problem()
+    space = SPACES.get(name, SPACE)
     m = METHODS[name]()
-    full = tune.optimize(SPACE, train, w, 6, state=tune.init_state(SPACE, sc, m), patience=100, method=m)
+    full = tune.optimize(space, train, w, 6, state=tune.init_state(space, sc, m), patience=100, method=m)
     costs = [r["cost"] for r in full.history]
     assert len(costs) == 6 and all(np.isfinite(costs))
     assert full.best_cost < costs[0]  # something better than the start was found
@@ -48,13 +53,13 @@ def test_method_improves_and_resume_equals_uninterrupted(name):
     sims = [r["sims"] for r in full.history]
     assert sims == sorted(sims) and full.sims == sims[-1] >= 6 * 2
     # the best design reproduces its cost
-    assert float(tune.batch_cost(SPACE)(full.best_u, SPACE.explicit(train), w)[0]) == pytest.approx(full.best_cost,
+    assert float(tune.batch_cost(space)(full.best_u, space.explicit(train), w)[0]) == pytest.approx(full.best_cost,
                                                                                                    rel=1e-5)
     # interrupted after 3 iterations, saved, restored in a "new process" (pickle), continued
-    half = tune.optimize(SPACE, train, w, 3, state=tune.init_state(SPACE, sc, m), patience=100, method=m)
+    half = tune.optimize(space, train, w, 3, state=tune.init_state(space, sc, m), patience=100, method=m)
     blob = pickle.dumps(tune.state_to_payload(half, m))
     m2 = METHODS[name]()
-    resumed = tune.optimize(SPACE, train, w, 6, state=tune.state_from_payload(pickle.loads(blob), m2),
+    resumed = tune.optimize(space, train, w, 6, state=tune.state_from_payload(pickle.loads(blob), m2),
                             patience=100, method=m2)
     assert [r["cost"] for r in resumed.history] == costs
     for k in full.best_u:

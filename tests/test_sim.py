@@ -72,7 +72,7 @@ def test_literal_preset_diverges_as_a_flag():
 
 
 def test_jit_equals_eager():
-    sc = scenario.as_float(jaxdsc.presets.yue2017(t_final=0.02, dt=1e-3, record_dt=0.005))
+    sc = scenario.as_float(jaxdsc.presets.yue2017(t_final=0.01, dt=1e-3, record_dt=0.005))  # eager runs op by op: keep it short
     with jax.disable_jit():
         eager = sim.simulate(sc)
     jitted = jax.jit(sim.simulate)(sc)

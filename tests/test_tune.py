@@ -68,6 +68,7 @@ def test_gain_space_roundtrip_and_bounds():
         tune.optimize(high, batch, w, 2, opt, tune.init_state(high, sc.gains, opt))
 
 
+@pytest.mark.slow  # Adam's descent and determinism are also the CLI resume tests' (tests/test_tuning_cli.py)
 def test_optimize_reduces_cost_and_is_deterministic():
     sc = scenario.as_float(_short(0.3, 1e-3))
     batch = scenario.as_float(jaxdsc.stack([sc]))

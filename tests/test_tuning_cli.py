@@ -163,6 +163,12 @@ def test_resume_without_checkpoint_and_bad_options(tmp_path: Path, capsys: pytes
     with pytest.raises(SystemExit):
         cli.main(["--batch", "0"])
     assert cli.main([*TINY, "--horizon", "0.205", "--out", str(tmp_path / "x")]) == 2  # not on the record grid
+    for bad in ("1", "0,-1", "a,b"):  # --smooth VDOT,CHAT: two finite widths >= 0
+        with pytest.raises(SystemExit):
+            cli.main([*TINY, "--smooth", bad])
+    capsys.readouterr()
+    assert cli.main([*TINY, "--method", "cmaes", "--smooth", "0,0.05", "--out", str(tmp_path / "s")]) == 2
+    assert "adam only" in capsys.readouterr().err
 
 
 def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:

@@ -83,6 +83,16 @@ class SettingsError(Exception):
 # ----------------------------------------------------------------------------------------------
 
 
+def _smooth_widths(text: str) -> tuple[float, float]:
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 2 or not all(math.isfinite(v) and v >= 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"expected VDOT,CHAT, two finite numbers >= 0 (got {text!r})")
+    return vals
+
+
 def _gain_names(text: str) -> tuple[str, ...]:
     from jaxdsc.tune import DEFAULT_BOUNDS, DESIGN_EXTRAS
 
@@ -184,6 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(one pass carrying a tangent per gain scalar; for a few gains)")
     o.add_argument("--objective", choices=("log", "mean", "unit"), default="log",
                    help="gradient of mean log J (robust when one plant's J dwarfs the others') or of mean J")
+    o.add_argument("--smooth", type=_smooth_widths, default=None, metavar="VDOT,CHAT",
+                   help="adam: take the gradient on a smoothed surrogate of the training cost (widths of the "
+                        "backlash reversals in v/s and of the c-hat projection gate; tune.Gradient.smooth_vdot, "
+                        "smooth_chat); the cost reported and the best iterate stay the exact model's")
     o.add_argument("--patience", type=_positive_int, default=20, metavar="N",
                    help="early stop after N iterations without a 0.1%% improvement of the best batch cost")
     o.add_argument("--init", type=Path, default=None, metavar="GAINS_JSON",
@@ -485,11 +499,14 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
         **({"method": args.method, "method_options": _method_options(args)} if args.method != "adam" else {}),
         **({"budget_s": args.budget_s} if args.budget_s is not None else {}),
         **({"per_rule": True} if args.per_rule else {}),
+        **({"smooth": list(args.smooth)} if args.smooth is not None else {}),
     }
 
 
 def _method_options(args: argparse.Namespace) -> dict[str, Any]:
     """Keyword arguments of tune.make_method for a non-Adam method."""
+    if args.smooth is not None:
+        raise SettingsError("--smooth applies to --method adam only (a gradient on the smoothed surrogate)")
     if args.method == "cmaes":
         return {"sigma0": args.sigma0, "popsize": args.popsize, "seed": args.seed}
     if args.method == "random":
@@ -504,7 +521,9 @@ def _method(settings: dict[str, Any]) -> Any:
 
     if settings.get("method", "adam") == "adam":
         opt = tune.make_optimizer(lr=settings["lr"], iters=settings["schedule_iters"], clip=settings["clip"])
-        return tune.Gradient(opt=opt, mode=settings["mode"], objective=settings["objective"])
+        sv, sc = settings.get("smooth", (0.0, 0.0))
+        return tune.Gradient(opt=opt, mode=settings["mode"], objective=settings["objective"],
+                             smooth_vdot=sv, smooth_chat=sc)
     return tune.make_method(settings["method"], **settings["method_options"])
 
 

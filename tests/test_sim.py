@@ -157,7 +157,7 @@ def test_record_subset_and_integrals_only():
 
 
 def test_no_buffer_copies_in_the_loop():
-    # PERF_NOTES 1/5: the ring buffer must be updated in place (write first, then read); a
+    # the ring buffer must be updated in place (write first, then read); a
     # buffer-sized copy in the compiled loop is the regression that makes long delays O(L) per step
     base = jaxdsc.presets.yue2017(t_final=0.1, dt=1e-3)
     L = scenario.history_length(base)

@@ -1,4 +1,4 @@
-"""The ring buffer's custom VJP (``delay.write_gather``: reverse mode without a copy of the history per step) against plain autodiff.
+"""The ring buffer's custom VJP (``delay.write_gather``: reverse mode with no history copy per step) against plain autodiff.
 
 A toy delay loop driven like ``sim.step``: each step writes a sample that depends on the state,
 reads P delayed values at lags that depend on a parameter, and feeds them back.  The gradient of

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import datetime
 import os
-import platform
 import resource
 import sys
 import time
@@ -13,22 +12,10 @@ from pathlib import Path
 
 import jax
 
+from jaxdsc._cli import cpu_model  # also imported from here by bench_grad
 from jaxdsc._io import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
-
-
-def cpu_model() -> str:
-    """The CPU's model name (from /proc/cpuinfo where there is one)."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return cpu
 
 
 def machine() -> str:

@@ -26,21 +26,10 @@ import jaxdsc
 from jaxdsc import montecarlo, presets, scenario, tune
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", required=True, help="output folder of tuning/optimize_gains.py (with gains.json)")
-    ap.add_argument("--n", type=int, default=256)
-    ap.add_argument("--seed", type=int, default=12345)
-    ap.add_argument("--chunk", type=int, default=256)
-    args = ap.parse_args()
-    d = json.loads((Path(args.run) / "gains.json").read_text())
-    sc = scenario.as_float(presets.get(d["preset"]))
-    designs = {"paper": sc.gains}
-    if d.get("start"):  # a run started from an earlier run's gains (optimize_gains.py --init)
-        designs["start (--init)"] = tune.gains_from_dict(d["start"], sc.gains)
-    designs["gradient"] = tune.gains_from_dict(d["tuned"], sc.gains)
-    if d.get("baseline"):
-        designs["random search"] = tune.gains_from_dict(d["baseline"], sc.gains)
+def evaluate_designs(sc: jaxdsc.Scenario, designs: dict[str, jaxdsc.Gains], n: int, seed: int,
+                     chunk: int) -> dict[str, dict[str, float]]:
+    """Default cost, RMS z1, share with max|v| <= M, p99 / largest max|v| and divergences of every design
+    on the same ``n`` perturbed plants (``montecarlo.default_uncertainty``, ``seed``), full horizon."""
     # the acceptance is judged on the *default* cost (M = 25), whatever weights the run trained with
     w = scenario.as_float(tune.CostWeights())
     M = float(w.v_limit)
@@ -52,13 +41,12 @@ def main() -> None:
         gb = scenario.broadcast(g, batch.x0.shape[0])
         return tune.batch_tracking_cost(batch, gb, w, checkpoint=False)
 
-    rows, res = [], {}
-    t0 = time.perf_counter()
+    res = {}
     for name, g in designs.items():
         js, rms, vmax, div = [], [], [], []
-        for c0 in range(0, args.n, args.chunk):
-            idx = jnp.arange(c0, min(c0 + args.chunk, args.n))
-            batch = scenario.as_float(montecarlo.sample(sc, unc, idx, args.seed))
+        for c0 in range(0, n, chunk):
+            idx = jnp.arange(c0, min(c0 + chunk, n))
+            batch = scenario.as_float(montecarlo.sample(sc, unc, idx, seed))
             j, aux = evaluate(batch, scenario.as_float(g))
             js.append(np.asarray(j))
             rms.append(np.asarray(aux["rms_z1"]))
@@ -68,6 +56,92 @@ def main() -> None:
         res[name] = dict(cost=float(js.mean()), rms=float(np.mean(rms[~div])) if (~div).any() else float("nan"),
                          frac_v=float(np.mean(vmax <= M)), div=int(div.sum()),
                          v99=float(np.percentile(vmax, 99)), vmax=float(vmax.max()))
+    return res
+
+
+def compare_runs(runs: list[str], n: int, seeds: list[int], chunk: int, section: str) -> None:
+    """One row per run folder (its tuned design; the paper's gains once), each on the same held-out
+    samples: the evidence table behind the CLI's defaults."""
+    docs = {r: json.loads((Path(r) / "gains.json").read_text()) for r in runs}
+    presets_used = {d["preset"] for d in docs.values()}
+    if len(presets_used) != 1:
+        raise SystemExit(f"--compare: runs of different presets {sorted(presets_used)}")
+    sc = scenario.as_float(presets.get(presets_used.pop()))
+    designs = {"paper": sc.gains, **{r: tune.gains_from_dict(d["tuned"], sc.gains) for r, d in docs.items()}}
+    t0 = time.perf_counter()
+    res = {s: evaluate_designs(sc, designs, n, s, chunk) for s in seeds}
+    wall = time.perf_counter() - t0
+    rows = []
+    for name in designs:
+        d = docs.get(name)
+        if d is None:
+            how, train, its = "the preset's gains", "", ""
+        else:
+            st, opt = d["settings"], d["optimisation"]
+            method = st.get("method", "adam")  # Adam runs record no method (older checkpoints stay resumable)
+            # runs written before the method bookkeeping record no d: count the tuned scalars (gains only)
+            dim = opt.get("d") or sum(int(np.size(d["tuned"][k])) for k in d["tuned_names"])
+            how = (f"{method}, d = {dim}, seed {st['seed']}"
+                   + (f", lr {st['lr']}" if method == "adam" else "")
+                   + (f", smooth {st['smooth']}" if st.get("smooth") else "")
+                   + (", from --init" if st.get("init") else ""))
+            train = f"{d['costs']['train']['tuned']['cost']:.4g}"
+            its = f"{opt['iterations']} ({opt['stopped_by']})"
+            if "wall_s_iterations" in opt:  # runs written before the wall-clock bookkeeping have no times
+                its += f", {opt['wall_s_iterations']:.0f} s + {opt['compile_s']:.0f} s"
+        per = [res[s][name] for s in seeds]
+        rows.append(f"| `{name}` | {how} | {train} | {its} | " + " / ".join(f"{r['cost']:.4g}" for r in per) + " | "
+                    + " / ".join(f"{r['rms'] / res[s]['paper']['rms']:.3f}" for s, r in zip(seeds, per, strict=True))
+                    + " | " + " / ".join(f"{100 * r['frac_v']:.1f} %" for r in per) + " | "
+                    + " / ".join(f"{r['v99']:.4g}" for r in per) + " | " + " / ".join(str(r["div"]) for r in per) + " |")
+    body = "\n".join([
+        f"## Defaults of the tuning CLI (`benchmarks/bench_tuning.py --compare`, section {section!r})",
+        "",
+        machine(),
+        "",
+        f"Held-out: {len(seeds)} samples of {n} perturbed plants (montecarlo.default_uncertainty, seeds "
+        f"{', '.join(map(str, seeds))}), {sc.config.t_final:g} s at dt {sc.config.dt:g}; default cost weights; every "
+        f"design on the same plants. Evaluation wall time {wall:.0f} s. Training: each run's own 8 plants "
+        "(its seed), 5 s at dt 5e-4; wall = iterations + compilation.",
+        "",
+        "| run | method | training cost | iterations (stop), wall | held-out mean cost | RMS z1 ÷ paper's | "
+        "share max abs v <= 25 | p99 max abs v | diverged |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+    ])
+    print(body)
+    write_section(section, body)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", help="output folder of tuning/optimize_gains.py (with gains.json)")
+    ap.add_argument("--compare", nargs="+", metavar="DIR",
+                    help="instead of --run: evaluate the tuned design of each run folder on the same held-out samples "
+                         "(--seeds) and write RESULTS.md section --section")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[12345, 23456], help="held-out samples of --compare")
+    ap.add_argument("--section", default="defaults", help="RESULTS.md section written by --compare")
+    ap.add_argument("--n", type=int, default=256)
+    ap.add_argument("--seed", type=int, default=12345)
+    ap.add_argument("--chunk", type=int, default=256)
+    args = ap.parse_args()
+    if args.compare:
+        compare_runs(args.compare, args.n, args.seeds, args.chunk, args.section)
+        return
+    if not args.run:
+        ap.error("give --run DIR or --compare DIR [DIR ...]")
+    d = json.loads((Path(args.run) / "gains.json").read_text())
+    sc = scenario.as_float(presets.get(d["preset"]))
+    designs = {"paper": sc.gains}
+    if d.get("start"):  # a run started from an earlier run's gains (optimize_gains.py --init)
+        designs["start (--init)"] = tune.gains_from_dict(d["start"], sc.gains)
+    designs[d["settings"].get("method", "adam")] = tune.gains_from_dict(d["tuned"], sc.gains)
+    if d.get("baseline"):
+        designs["random search"] = tune.gains_from_dict(d["baseline"], sc.gains)
+    M = float(tune.CostWeights().v_limit)
+    rows = []
+    t0 = time.perf_counter()
+    res = evaluate_designs(sc, designs, args.n, args.seed, args.chunk)
     wall = time.perf_counter() - t0
     base = res["paper"]["cost"]
     for name, r in res.items():

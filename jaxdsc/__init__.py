@@ -22,7 +22,8 @@ __all__ = [
     "simulate", "stack", "step", "validate",
 ]
 
-# analysis and figures (metrics: NumPy only; plotting: Matplotlib, no pyplot state)
-from . import metrics, plotting  # noqa: E402
+# studies over the loop: tuning (optax, cma), Monte Carlo, analysis and figures (metrics: NumPy
+# only; plotting: Matplotlib, no pyplot state)
+from . import metrics, montecarlo, plotting, tune  # noqa: E402
 
-__all__ += ["metrics", "plotting"]
+__all__ += ["metrics", "montecarlo", "plotting", "tune"]

@@ -1,9 +1,24 @@
-"""argparse ``type=`` helpers shared by the command-line tools (clear messages, finite values)."""
+"""Helpers shared by the command-line tools: argparse ``type=`` checks (clear messages, finite
+values) and the machine facts a run records."""
 
 from __future__ import annotations
 
 import argparse
 import math
+import platform
+
+
+def cpu_model() -> str:
+    """The CPU's model name (from /proc/cpuinfo where there is one, else what ``platform`` knows):
+    wall times mean little without it."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _number(text: str) -> float:

@@ -86,6 +86,13 @@ class SimConfig:
     def n_records(self) -> int:
         return self.steps // self.stride + 1
 
+    @property
+    def stroke_width(self) -> float:
+        """Smoothing width of the backlash stroke |Δv| per step (v units): ``smooth_vdot · dt``,
+        0 for the exact model (``hysteresis.segment``'s ``width``).  The RK4 mid stages see about half a
+        step's stroke, so there the same width rounds the kink relatively more (a surrogate either way)."""
+        return self.smooth_vdot * self.dt
+
 
 @pytree_dataclass
 class ControllerInit:

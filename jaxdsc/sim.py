@@ -236,7 +236,7 @@ def _derivative(
     y = x[0] if noise is None else x[0] + noise  # measured output
     v, aux = _control_at(sc, dyn, t, noise)
     cfg = sc.config
-    u = hysteresis.segment(u_ref, v_ref, v, p.hysteresis, cfg.smooth_vdot * cfg.dt)  # backlash update, S-2
+    u = hysteresis.segment(u_ref, v_ref, v, p.hysteresis, cfg.stroke_width)  # backlash update, S-2
     phi = hysteresis.output(u, v, p.hysteresis)
     d = Dyn(
         x=_lead(plants.rhs(plant, p, x, phi, xd, integrals), plant.n, _batch(sc)),  # eq. (1) / (74)
@@ -392,7 +392,7 @@ def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Arra
     t = s.k.astype(dtype) * sc.config.dt
     dyn = s.dyn
     v, aux = _control_at(sc, dyn, t, measurement_noise(sc, s.k))
-    u = hysteresis.segment(s.u, s.v_prev, v, sc.params.hysteresis, sc.config.smooth_vdot * sc.config.dt)
+    u = hysteresis.segment(s.u, s.v_prev, v, sc.params.hysteresis, sc.config.stroke_width)
     cs = dyn.ctrl
     allf = {
         "t": jnp.broadcast_to(t, s.diverged.shape),

@@ -50,7 +50,8 @@ class CostWeights:
     time average over the horizon (or the late window).  Defaults are scaled so each term but
     the peak is O(1) for the paper's gains (whose start-up peak of 45 on the nominal plant costs
     about 4000; w_peak = 10 makes staying under M worth more than any other term):
-    z_ref = 0.006 (RMS z_1 of the paper, S-12), v_ref = 10, vdot_ref = 400 1/s (the paper's
+    z_ref = 0.006 (RMS z_1 of the paper's gains as simulated here, 0.0059 over 50 s; the paper prints
+    no RMS, S-12), v_ref = 10, vdot_ref = 400 1/s (the paper's
     ≈10 Hz chatter), M = 25 (Fig. 3, Assumption 4), s = 0.5.
     """
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,6 +15,16 @@ from jaxdsc import scenario, tune
 
 def _short(t_final: float = 0.1, dt: float = 1e-3) -> jaxdsc.Scenario:
     return jaxdsc.presets.yue2017(t_final=t_final, dt=dt, record_dt=0.01)
+
+
+def test_import_jaxdsc_exposes_the_study_modules():
+    """README's entry points ``jaxdsc.tune`` and ``jaxdsc.montecarlo`` after a bare ``import jaxdsc``
+    (a fresh interpreter: here the test module has already imported them)."""
+    import subprocess
+    import sys
+
+    code = "import jaxdsc; jaxdsc.tune.optimize; jaxdsc.tune.CMAES; jaxdsc.montecarlo.run; jaxdsc.plotting"
+    subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
 
 
 def test_cost_terms_scale_with_paper_gains():

@@ -19,8 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # forward mode on two gains compiles in about half the time of the default reverse mode on seven
 # (forward == reverse is tests/test_tune.py's business; here only the command line is tested)
 TUNED = ["lam", "tau"]
-TINY = ["--horizon", "0.2", "--dt", "1e-3", "--batch", "2", "--eval-horizon", "0.2", "--eval-dt", "1e-3",
-        "--eval-batch", "2", "--seed", "3", "--mode", "forward", "--tune", ",".join(TUNED), "--quiet"]
+TINY = ["--method", "adam", "--horizon", "0.2", "--dt", "1e-3", "--batch", "2", "--eval-horizon", "0.2", "--eval-dt",
+        "1e-3", "--eval-batch", "2", "--seed", "3", "--mode", "forward", "--tune", ",".join(TUNED), "--quiet"]
 
 
 def _load_cli():
@@ -148,6 +148,10 @@ def test_resume_refuses_changed_settings(full_run: Path, capsys: pytest.CaptureF
     assert cli.main([*TINY, "--iters", "3", "--mode", "reverse", "--resume", "--out", str(full_run)]) == 2
     assert cli.main([*TINY, "--iters", "3", "--schedule-iters", "5", "--resume", "--out", str(full_run)]) == 2
     assert cli.main([*TINY, "--iters", "2", "--resume", "--out", str(full_run)]) == 2  # behind the checkpoint
+    capsys.readouterr()
+    # an Adam run (its settings name no method) resumed under the default method (CMA-ES) is refused
+    assert cli.main([*TINY[2:], "--iters", "3", "--resume", "--out", str(full_run)]) == 2
+    assert "method" in capsys.readouterr().err
     # a fresh start into a directory holding a checkpoint needs --force
     assert cli.main([*TINY, "--iters", "3", "--out", str(full_run)]) == 2
     assert "--force" in capsys.readouterr().err
@@ -181,6 +185,9 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
                 "--v-soft", "--tune", "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet",
                 "--schedule-iters", "--init"):
         assert opt in text, opt
+    # the defaults a new user gets: the setting benchmarks/RESULTS.md "defaults" measured as reproducible
+    args = cli.build_parser().parse_args([])
+    assert args.method == "cmaes" and args.tune == cli.DEFAULT_TUNE and "rules" in args.tune and "K" in args.tune
 
 
 def test_init_fine_tunes_from_an_earlier_run(full_run: Path, tmp_path: Path,

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Robust gradient tuning of the controller's design gains over a batch of perturbed plants.
+"""Robust tuning of the controller's design over a batch of perturbed plants.
 
     python tuning/optimize_gains.py [options]          (see --help)
 
@@ -7,7 +7,10 @@ Pipeline
 --------
 1. Training batch: ``montecarlo.sample(preset, default_uncertainty(), arange(batch), seed)`` at
    the training step/horizon (``--dt``, ``--horizon``).
-2. ``tune.optimize`` (Adam + clipping + warmup-cosine schedule + early stopping) from the
+2. ``tune.optimize`` with ``--method``: CMA-ES by default (``DEFAULT_METHOD``, on the gains, K and the
+   shared rule base, ``DEFAULT_TUNE``: the setting benchmarks/RESULTS.md "defaults" measured as
+   stable and reproducible), or Adam on the batch gradient (clipping + warmup-cosine schedule),
+   L-BFGS or a (1+1)-ES; early stopping by ``--patience``.  It starts from the
    preset's (paper) gains, or from an earlier run's tuned gains (``--init``); after every
    iteration the state is checkpointed and the log is rewritten (both atomically), so
    ``--resume`` continues exactly where the run stopped.
@@ -48,12 +51,19 @@ from typing import Any
 
 import numpy as np
 
+from jaxdsc._cli import cpu_model
 from jaxdsc._cli import nonneg_float as _nonneg_float
 from jaxdsc._cli import positive_float as _positive_float
 from jaxdsc._cli import positive_int as _positive_int
 
 PROG = "optimize_gains.py"
 METHODS = ("adam", "lbfgs", "cmaes", "random")
+# The defaults follow benchmarks/RESULTS.md "defaults" (docs/methods.md "The CLI's defaults"): CMA-ES on the
+# gains, K and the shared rule base (d = 26 for yue2017) had no blow-up after its best generation, gave the
+# same design bit for bit on two CPUs and finished first; Adam (on the smoothed surrogate) crossed the peak
+# penalty's wall again and again.  Held-out costs still vary across seeds for every method (7x for CMA-ES).
+DEFAULT_METHOD = "cmaes"
+DEFAULT_TUNE = ("lam", "tau", "gamma", "sigma_theta", "sigma_beta", "sigma_c", "sigma_eps", "K", "rules")
 FORMAT = 1
 CHECKPOINT = "checkpoint.pkl"
 LOG = "log.jsonl"
@@ -111,14 +121,14 @@ def _gain_names(text: str) -> tuple[str, ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     from jaxdsc.presets import DEFAULT_DT, PRESETS
-    from jaxdsc.tune import DEFAULT_BOUNDS, DEFAULT_TUNED, CostWeights
+    from jaxdsc.tune import DEFAULT_BOUNDS, CostWeights
 
     w = CostWeights()
     p = argparse.ArgumentParser(
         prog=PROG,
         description=(
-            "Tune the design gains of the adaptive fuzzy DSC controller by gradient descent (optax Adam) "
-            "on the mean closed-loop cost over a batch of perturbed plants "
+            "Tune the design of the adaptive fuzzy DSC controller (gains, observer gain K, rule base) by CMA-ES "
+            "(default) or by gradient descent (optax Adam) on the closed-loop cost over a batch of perturbed plants "
             "(jaxdsc.montecarlo.default_uncertainty), then compare the paper's and the tuned gains on the "
             "training batch and on held-out perturbed plants."
         ),
@@ -130,7 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
             "Resuming: --resume continues from the checkpoint's iteration and refuses if a setting that "
             "defines the iterates differs (preset, batch, horizon, dt, seed, weights, --tune, lr, mode, "
             "patience, schedule-iters); --iters may grow; --eval-* and --baseline may change.  "
-            f"Example: python tuning/{PROG} --iters 40 --batch 8 --baseline --out runs/tune"
+            f"Examples: python tuning/{PROG} --out runs/tune (the defaults); python tuning/{PROG} --method adam "
+            "--smooth 0,0.05 --lr 1 --out runs/adam (the gradient on the smoothed surrogate)"
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -151,8 +162,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "held-out plants get independent streams (jaxdsc.scenario.MeasurementNoise)")
     g.add_argument("--noise-dt", type=_positive_float, default=1e-3, metavar="S",
                    help="sample-and-hold period of the noise (s; a multiple of --dt and --eval-dt)")
-    g.add_argument("--tune", type=_gain_names, default=",".join(DEFAULT_TUNED), metavar="G[,G...]",
-                   help=f"comma-separated gains to tune; tunable: {','.join(DEFAULT_BOUNDS)}")
+    g.add_argument("--tune", type=_gain_names, default=",".join(DEFAULT_TUNE), metavar="G[,G...]",
+                   help="comma-separated gains and design parameters to tune; tunable: "
+                        f"{','.join(DEFAULT_BOUNDS)} and rules (one shared rule base), rules_input (per approximator "
+                        "and input), theta0")
 
     c = p.add_argument_group("cost weights (jaxdsc.tune.CostWeights; each term is O(1) for the paper's gains)")
     c.add_argument("--w-track", type=_nonneg_float, default=float(w.track), metavar="W",
@@ -173,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="softness of the smooth maximum: s log sum exp(|v_k|/s), at most s log(steps) above max|v|")
 
     o = p.add_argument_group("optimiser")
-    o.add_argument("--method", choices=METHODS, default="adam",
+    o.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
                    help="adam: Adam on the batch gradient; lbfgs: L-BFGS with a backtracking line search "
                         "(--objective mean|log); cmaes: CMA-ES (population evaluated as one batch); random: (1+1)-ES")
     o.add_argument("--budget-s", type=_positive_float, default=None, metavar="S",
@@ -183,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--popsize", type=_positive_int, default=None, help="CMA-ES population (default 4 + 3 ln d)")
     o.add_argument("--per-rule", action="store_true", help="tune gamma and sigma_theta per rule, (n, Q)")
     o.add_argument("--iters", type=_positive_int, default=100, metavar="N",
-                   help="stop after N gradient iterations (may grow on --resume)")
+                   help="stop after N iterations (CMA-ES: generations; may grow on --resume)")
     o.add_argument("--lr", type=_positive_float, default=0.1, help="peak learning rate (warmup-cosine schedule)")
     o.add_argument("--schedule-iters", type=_positive_int, default=None, metavar="N",
                    help="length of the learning-rate schedule (default: --iters of the run that starts; on "
@@ -258,10 +271,11 @@ def _dumps(doc: Any, indent: int | None = None) -> str:
     return json.dumps(_py(doc), indent=indent, allow_nan=False)
 
 
-def _versions() -> dict[str, str]:
+def _versions() -> dict[str, Any]:
     import jax
 
-    out = {"python": platform.python_version(), "platform": platform.platform()}
+    out = {"python": platform.python_version(), "platform": platform.platform(), "cpu": cpu_model(),
+           "cpu_count": os.cpu_count()}
     for pkg in ("jaxdsc", "jax", "jaxlib", "optax", "numpy", "matplotlib"):
         try:
             out[pkg] = importlib.metadata.version(pkg)

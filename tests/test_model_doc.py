@@ -19,8 +19,9 @@ EXCLUDED = {MODEL.resolve(), Path(__file__).resolve()}
 
 # S-7, S-7.1, A-4.0, A12; "S-7" inside "S-7.1" is not a separate citation, GPU names such as "NVIDIA A10" are not labels
 LABEL = re.compile(r"(?<!NVIDIA )(?<!nvidia-)\b(?:[SA]-\d+(?:\.\d+)?|A\d{1,2})(?!\w|\.\d)")
-FORBIDDEN = (re.compile(r"SPEC\.md"), re.compile(r"PERF_NOTES"), re.compile(r"/work/shared"),
-             re.compile(r"yue2017\.txt"), re.compile(r"\bthe spec\b", re.IGNORECASE))
+# a file name as the page would cite it, and an absolute path (not the // of a URL)
+FILE_NAME = re.compile(r"[A-Za-z0-9_/.-]+\.(?:md|py|ipynb|txt|json|tsv|csv)\b")
+ABSOLUTE_PATH = re.compile(r"(?<![\w.~/:])/[A-Za-z_][\w.-]*/")
 
 
 def _text(path: Path) -> str:
@@ -100,7 +101,19 @@ def test_contents_lists_every_heading_label() -> None:
             assert _has_token(contents, m.group(0)), f"{m.group(0)} is missing from the contents table"
 
 
+def _in_repository(name: str) -> bool:
+    """A file name the page cites is a file of the repository: relative to docs/ (a link), to the root,
+    or to the package (``controller.py``)."""
+    if any((base / name).is_file() for base in (MODEL.parent, ROOT, ROOT / "jaxdsc")):
+        return True
+    return "/" not in name and any(ROOT.glob(f"*/{name}"))
+
+
 def test_no_references_outside_the_repository() -> None:
     text = _model()
-    for pat in FORBIDDEN:
-        assert not pat.search(text), f"docs/model.md mentions {pat.pattern!r}"
+    names = set(FILE_NAME.findall(text))
+    assert "controller.py" in names and "numerics.md" in names  # the collector sees the page's citations
+    outside = sorted(n for n in names if not _in_repository(n))
+    assert not outside, f"docs/model.md cites files the repository does not hold: {outside}"
+    assert not ABSOLUTE_PATH.search(text), f"docs/model.md names a machine path: {ABSOLUTE_PATH.search(text)}"
+    assert _in_repository("sim.py") and not _in_repository("NOTES.md") and ABSOLUTE_PATH.search("see /home/x/a")

@@ -55,6 +55,7 @@ from jaxdsc._cli import cpu_model
 from jaxdsc._cli import nonneg_float as _nonneg_float
 from jaxdsc._cli import positive_float as _positive_float
 from jaxdsc._cli import positive_int as _positive_int
+from jaxdsc.tune import DEFAULT_TUNED
 
 PROG = "optimize_gains.py"
 METHODS = ("adam", "lbfgs", "cmaes", "random")
@@ -63,7 +64,7 @@ METHODS = ("adam", "lbfgs", "cmaes", "random")
 # same design bit for bit on two CPUs and finished first; Adam (on the smoothed surrogate) crossed the peak
 # penalty's wall again and again.  Held-out costs still vary across seeds for every method (7x for CMA-ES).
 DEFAULT_METHOD = "cmaes"
-DEFAULT_TUNE = ("lam", "tau", "gamma", "sigma_theta", "sigma_beta", "sigma_c", "sigma_eps", "K", "rules")
+DEFAULT_TUNE = DEFAULT_TUNED + ("K", "rules")  # the library's default gains, the observer gain and the rule base
 FORMAT = 1
 CHECKPOINT = "checkpoint.pkl"
 LOG = "log.jsonl"

@@ -116,4 +116,4 @@ def test_no_references_outside_the_repository() -> None:
     outside = sorted(n for n in names if not _in_repository(n))
     assert not outside, f"docs/model.md cites files the repository does not hold: {outside}"
     assert not ABSOLUTE_PATH.search(text), f"docs/model.md names a machine path: {ABSOLUTE_PATH.search(text)}"
-    assert _in_repository("sim.py") and not _in_repository("NOTES.md") and ABSOLUTE_PATH.search("see /home/x/a")
+    assert _in_repository("sim.py") and not _in_repository("NOTES.md") and ABSOLUTE_PATH.search("see /a/b")

@@ -4,10 +4,26 @@ Reference implementation of Yue, Wei, Chen & Zhang (2017), Int. J. Adv. Robotic 
 DOI 10.1177/1729881417733886, as a pure, jitted, vmappable ``lax.scan``.
 """
 
-from . import controller, delay, fuzzy, hysteresis, observer, openloop, plants, presets, reference, scenario, sim
+from . import (
+    backstepping,
+    controller,
+    controllers,
+    delay,
+    fuzzy,
+    hysteresis,
+    observer,
+    openloop,
+    pid,
+    plants,
+    presets,
+    reference,
+    scenario,
+    sim,
+)
 from .controller import ControllerState, Gains
 from .fuzzy import FuzzyRules
 from .hysteresis import Backlash
+from .pid import PIDGains
 from .plants import Plant, PlantParams
 from .reference import SumOfSines
 from .scenario import ControllerInit, Scenario, SimConfig, stack, validate
@@ -16,9 +32,10 @@ from .sim import Result, rollout, rollout_batch, simulate, step
 __version__ = "0.1.0"
 
 __all__ = [
-    "Backlash", "ControllerInit", "ControllerState", "FuzzyRules", "Gains", "Plant", "PlantParams",
-    "Result", "Scenario", "SimConfig", "SumOfSines", "controller", "delay", "fuzzy", "hysteresis",
-    "observer", "openloop", "plants", "presets", "reference", "rollout", "rollout_batch", "scenario", "sim",
+    "Backlash", "ControllerInit", "ControllerState", "FuzzyRules", "Gains", "PIDGains", "Plant", "PlantParams",
+    "Result", "Scenario", "SimConfig", "SumOfSines", "backstepping", "controller", "controllers", "delay", "fuzzy",
+    "hysteresis", "observer", "openloop", "pid", "plants", "presets", "reference", "rollout", "rollout_batch",
+    "scenario", "sim",
     "simulate", "stack", "step", "validate",
 ]
 

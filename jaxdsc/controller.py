@@ -7,7 +7,8 @@ the controller never sees the plant state, only y = x_1 (output feedback).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -108,6 +109,49 @@ def c_law_gain(gains: Gains) -> Array:
     return 16.0 * gains.varsigma * gains.eps * p_norm_sq(gains.P)
 
 
+def basis_of(gains: Gains, rules: fuzzy.FuzzyRules) -> Callable[[Array, int], Array]:
+    """ψ_a(x) of approximator a (0..n-1: ψ_1..ψ_n, n: ψ_Z), eq. (5): the static rule base, or the
+    traced one of ``gains.rules``.  x (d_a, *batch) -> (Q, *batch)."""
+    tr = gains.rules
+
+    def basis(x: Array, a: int) -> Array:
+        if tr is None:
+            return fuzzy.basis_lead(x, rules)
+        return fuzzy.basis_lead_params(x, tr.centres[a], tr.widths[a])
+
+    return basis
+
+
+def alpha_first(
+    gains: Gains, z1: Array, theta_psi1: Array, psiz_sq: Array, beta: Array, eps: Array, yr_dot: Array
+) -> Array:
+    """Eq. (54): α_{1,d} = -λ_1 z_1 - θ̂_1^T ψ_1 - β̂_1/(2ℓ_1²) ψ_Z^T ψ_Z z_1 - z_1/2 - ε̂_1 tanh(z_1/κ) + ẏ_r."""
+    return (
+        -gains.lam[0] * z1
+        - theta_psi1
+        - beta / (2.0 * gains.ell**2) * psiz_sq * z1
+        - 0.5 * z1  # A18: cancels z_1^2/2 of the Young bound (48)
+        - eps * jnp.tanh(z1 / gains.kappa)
+        + yr_dot
+    )
+
+
+def alpha_next(
+    gains: Gains, i: int, zi: Array, z_prev: Array, adot_prev: Array, e1: Array, omega_i: Array,
+    theta_psi_i: Array,
+) -> Array:
+    """Eq. (55) for step i+1 (0-based i = 1..n-1): α_{i+1,d} = -λ z - z_prev + α̇_prev - k e_1 - ω̂ tanh(z/κ)
+    - θ̂^T ψ; for i = n-1 it is the bracket N of (56), v = N/ĉ."""
+    return (
+        -gains.lam[i] * zi
+        - z_prev
+        + adot_prev
+        - gains.K[i] * e1
+        - omega_i * jnp.tanh(zi / gains.kappa)
+        - theta_psi_i
+    )
+
+
 def control(
     gains: Gains,
     rules: fuzzy.FuzzyRules,
@@ -125,27 +169,13 @@ def control(
     n = cs.x_hat.shape[0]
     xh = cs.x_hat
     e1 = y - xh[0]  # output estimation error y - x̂_1
-    tr = gains.rules
-
-    def basis(x: Array, a: int) -> Array:  # eq. (5): the static rule base, or the traced one of gains
-        if tr is None:
-            return fuzzy.basis_lead(x, rules)
-        return fuzzy.basis_lead_params(x, tr.centres[a], tr.widths[a])
-
+    basis = basis_of(gains, rules)
     psi = [basis(xh[: i + 1], i) for i in range(n)]  # ψ_i(x̂̄_i)
     theta_psi = jnp.stack([sum0(cs.theta[i] * psi[i]) for i in range(n)])
     z1 = y - yr
     psiz = basis(jnp.stack([z1, y]), n)  # ψ_Z(Z_1), Z_1 = [z_1, y] (A19)
     psiz_sq = sum0(psiz * psiz)
-    # eq. (54): α_{1,d}
-    a_d = (
-        -gains.lam[0] * z1
-        - theta_psi[0]
-        - cs.beta / (2.0 * gains.ell**2) * psiz_sq * z1
-        - 0.5 * z1  # A18: cancels z_1^2/2 of the Young bound (48)
-        - cs.eps * jnp.tanh(z1 / gains.kappa)
-        + yr_dot
-    )
+    a_d = alpha_first(gains, z1, theta_psi[0], psiz_sq, cs.beta, cs.eps, yr_dot)  # eq. (54)
     zs, ads, adots, alphas = [z1], [], [], []
     for i in range(1, n):
         alpha_prev = a_d if init else cs.alpha[i - 1]
@@ -156,14 +186,7 @@ def control(
         zi = xh[i] - alpha_prev
         zs.append(zi)
         # eq. (55) for 2 <= i <= n-1; for i = n this is the bracket N of (56)
-        a_d = (
-            -gains.lam[i] * zi
-            - zs[i - 1]
-            + adot_prev
-            - gains.K[i] * e1
-            - cs.omega[i - 1] * jnp.tanh(zi / gains.kappa)
-            - theta_psi[i]
-        )
+        a_d = alpha_next(gains, i, zi, zs[i - 1], adot_prev, e1, cs.omega[i - 1], theta_psi[i])
     bracket = a_d
     v = bracket / cs.c_hat  # eq. (56)
     aux = Aux(
@@ -202,6 +225,33 @@ def c_hat_rhs(
     return rhs
 
 
+def adaptive_derivatives(
+    gains: Gains, cs: Any, z: Array, psi: Array, theta_psi: Array, psiz_sq: Array, y: Array, v: Array,
+    c0: Array, a: Array, projection: bool, smooth: float = 0.0,
+) -> dict[str, Array]:
+    """Time derivatives of the observer (15) and the adaptive laws (60)-(61), shared by every
+    controller built on this observer (DSC and exact backstepping).
+
+    ``cs``: any state with fields x_hat, theta, beta, eps, omega, c_hat (:class:`ControllerState`);
+    z (n,) the error surfaces, psi (n, Q), theta_psi (n,), psiz_sq () as in :class:`Aux`.
+    Returns {field: derivative} for those six fields.
+    """
+    z1 = z[0]
+    th = jnp.tanh(z / gains.kappa)
+
+    def per_rule(g: Array) -> Array:  # (n, *batch) -> (n, 1, *batch); per-rule (n, Q, *batch) as is
+        return g if g.ndim == cs.theta.ndim else g[:, None]
+
+    return {
+        "x_hat": observer.derivatives(cs.x_hat, y, theta_psi, gains.K, cs.c_hat, v),  # (15)
+        "theta": per_rule(gains.gamma) * z[:, None] * psi - per_rule(gains.sigma_theta) * cs.theta,  # (61)
+        "beta": psiz_sq * z1 * z1 - gains.sigma_beta * cs.beta,  # (60), A16
+        "eps": z1 * th[0] - gains.sigma_eps * cs.eps,  # (60)
+        "omega": z[1:] * th[1:] - gains.sigma_omega * cs.omega,  # (61), A17
+        "c_hat": c_hat_rhs(gains, a, cs.c_hat, c0, v, projection, smooth),  # (60), S-8
+    }
+
+
 def derivatives(
     gains: Gains,
     cs: ControllerState,
@@ -214,19 +264,5 @@ def derivatives(
     smooth: float = 0.0,
 ) -> ControllerState:
     """Time derivatives of every controller state: observer (15), filters (50), laws (60)-(61)."""
-    z = aux.z
-    z1 = z[0]
-    th = jnp.tanh(z / gains.kappa)
-
-    def per_rule(g: Array) -> Array:  # (n, *batch) -> (n, 1, *batch); per-rule (n, Q, *batch) as is
-        return g if g.ndim == cs.theta.ndim else g[:, None]
-
-    return ControllerState(
-        x_hat=observer.derivatives(cs.x_hat, y, aux.theta_psi, gains.K, cs.c_hat, v),  # (15)
-        alpha=aux.alpha_dot,  # (50)
-        theta=per_rule(gains.gamma) * z[:, None] * aux.psi - per_rule(gains.sigma_theta) * cs.theta,  # (61)
-        beta=aux.psiz_sq * z1 * z1 - gains.sigma_beta * cs.beta,  # (60), A16
-        eps=z1 * th[0] - gains.sigma_eps * cs.eps,  # (60)
-        omega=z[1:] * th[1:] - gains.sigma_omega * cs.omega,  # (61), A17
-        c_hat=c_hat_rhs(gains, a, cs.c_hat, c0, v, projection, smooth),  # (60), S-8
-    )
+    d = adaptive_derivatives(gains, cs, aux.z, aux.psi, aux.theta_psi, aux.psiz_sq, y, v, c0, a, projection, smooth)
+    return ControllerState(alpha=aux.alpha_dot, **d)  # (50): α̇ = (α_d - α)/τ

@@ -162,7 +162,8 @@ def summary(res: Result, transient: float | None = None, t_final: float | None =
 
     Keys: ``t_final`` (T, last record time unless given), ``transient``, ``rms_z1`` (RMS z_1 on
     [0, T]), ``rms_z1_late`` (on [transient, T]), ``max_abs_z1_late`` (max |z_1| on [transient, T]),
-    ``v_min``/``v_max``, ``phi_min``/``phi_max``, ``c_hat_min``/``c_hat_max`` (over [0, T]),
+    ``v_min``/``v_max``, ``phi_min``/``phi_max``, ``c_hat_min``/``c_hat_max`` (over [0, T]; None
+    for a controller without ĉ),
     ``n_valid`` (valid record samples), ``diverged`` (bool) and ``t_diverged`` (s, None if not
     diverged).  ``transient`` (s) defaults to T / 2, like ``SimConfig.transient`` (25 s on 50 s).
     Values are floats for a single Result and (nested) lists for a batch; a statistic with no
@@ -179,6 +180,9 @@ def summary(res: Result, transient: float | None = None, t_final: float | None =
         "max_abs_z1_late": max_abs(res, "z1", transient, T) if transient <= T else float("nan"),
     }
     for f in ("v", "phi", "c_hat"):
+        if f == "c_hat" and res.c_hat is None:  # a controller without ĉ (e.g. PID)
+            out["c_hat_min"] = out["c_hat_max"] = float("nan")
+            continue
         out[f"{f}_min"], out[f"{f}_max"] = extremes(res, f, 0.0, T)
     out["n_valid"] = window_mask(res, 0.0, T).sum(axis=_rec_axis(res))
     out["diverged"] = np.asarray(res.diverged, bool)

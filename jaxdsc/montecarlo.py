@@ -521,7 +521,7 @@ def _first_violation(batch: Scenario) -> tuple[int, str] | None:
     c0 = np.asarray(batch.init.c0).reshape(b)
     if not (c0 > 0).all():
         return first(c0 > 0), "init.c0 (ĉ(0)) must be > 0"
-    if cfg.projection:
+    if cfg.projection and hasattr(batch.gains, "c_min"):  # the adaptive designs' ĉ projection (S-8)
         cmin = np.asarray(batch.gains.c_min).reshape(b, -1)[:, 0]
         if not (c0 >= cmin).all():
             return first(c0 >= cmin), "init.c0 (ĉ(0)) must be >= gains.c_min when the projection is on"
@@ -552,7 +552,8 @@ def _check_chunk(batch: Scenario, ids: np.ndarray) -> None:
 def _designs(sc: Scenario, gains: Any) -> dict[str, Gains]:
     if gains is None:
         return {"scenario": sc.gains}
-    if isinstance(gains, Gains):
+    kind = type(sc.gains)  # the scenario's controller's gains type (jaxdsc.Gains for DSC)
+    if isinstance(gains, kind):
         return {"design": gains}
     if isinstance(gains, Mapping):
         d = dict(gains)
@@ -563,8 +564,8 @@ def _designs(sc: Scenario, gains: Any) -> dict[str, Gains]:
     for lab, g in d.items():
         if not isinstance(lab, str) or not lab or "/" in lab:
             raise ValueError(f"design label must be a non-empty string without '/' (got {lab!r})")
-        if not isinstance(g, Gains):
-            raise ValueError(f"design {lab!r}: expected Gains (got {type(g).__name__})")
+        if not isinstance(g, kind):
+            raise ValueError(f"design {lab!r}: expected {kind.__name__} (got {type(g).__name__})")
     return d
 
 
@@ -580,6 +581,7 @@ def study_key(sc: Scenario, designs: Mapping[str, Gains], uncertainty: Uncertain
     h = hashlib.sha256()
     h.update(json.dumps({"version": STATE_VERSION, "unc": uncertainty.to_dict(), "config": repr(sc.config),
                          "plant": sc.plant.name, "rules": repr(sc.rules), "labels": list(designs),
+                         **({"controller": sc.controller.name} if sc.controller.name != "dsc" else {}),
                          "x64": bool(jax.config.jax_enable_x64), **settings}, sort_keys=True).encode())
     _digest(sc, h)
     for g in designs.values():
@@ -668,9 +670,9 @@ def run(
     rec_keep = tuple(dict.fromkeys(record)) if need_rec else ()
     rec_all = tuple(dict.fromkeys(record_all))
     rec = tuple(dict.fromkeys(rec_keep + rec_all + (("t",) if (need_rec or rec_all) else ())))
-    bad = set(rec) - set(sim.RECORD_FIELDS)
+    bad = set(rec) - set(sim.ALL_RECORD_FIELDS)
     if bad:
-        raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(sim.RECORD_FIELDS)}")
+        raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(sim.ALL_RECORD_FIELDS)}")
 
     n_proc, proc = (jax.process_count(), jax.process_index()) if multiprocess else (1, 0)
     sharding = None
@@ -843,3 +845,57 @@ def default_uncertainty() -> Uncertainty:
         "x0": uniform(-0.002, 0.002, mode="offset"),
     }
     return Uncertainty.from_dict(d)
+
+
+def third_order_uncertainty() -> Uncertainty:
+    """A moderate study around the third_order preset: hysteresis and plant coefficients ±20 %, delay
+    offsets -20 %..0 (kept inside the 0.8 s history buffer), initial state ±0.002 (offset)."""
+    d: dict[str, Dist] = {f"params.hysteresis.{k}": uniform(0.8, 1.2) for k in ("alpha", "c", "B1")}
+    d.update({f"params.coeffs.{k}": uniform(0.8, 1.2) for k in ("a1", "a2", "a3", "b1", "b3", "e2")})
+    d.update({f"params.coeffs.{k}": uniform(0.8, 1.0) for k in ("d1_off", "d3_off", "D2_off")})
+    d["x0"] = uniform(-0.002, 0.002, mode="offset")
+    return Uncertainty.from_dict(d)
+
+
+PRESET_UNCERTAINTY: dict[str, Callable[[], Uncertainty]] = {
+    "yue2017": default_uncertainty, "third_order": third_order_uncertainty}
+
+
+def loop_metrics(res: sim.Result, cfg: Any) -> dict[str, Array]:
+    """:func:`metrics_from` plus ``rms_v`` (RMS of v) and ``chatter`` (RMS of v̇ on the step grid, v/s)."""
+    it = res.integrals
+    return dict(metrics_from(res, cfg), rms_v=jnp.sqrt(it.iv2 / cfg.t_final), chatter=jnp.sqrt(it.idv2 / cfg.t_final))
+
+
+COMPARE_METRICS = ("rms_z1", "max_z1_late", "max_v", "rms_v", "chatter")
+
+
+def compare(sc: Scenario, designs: Mapping[str, Any], uncertainty: Uncertainty, n: int, seed: int = 0,
+            chunk: int = 256, v_limit: float = 25.0) -> dict[str, dict[str, float]]:
+    """Each design on the nominal plant and on the same ``n`` perturbed plants (common random numbers:
+    the samples depend on ``seed`` and the index only), over ``sc``'s horizon and step.
+
+    designs: {label: gains of ``sc``'s controller}.  Returns {label: {...}} with ``nominal_<m>`` and, over
+    the loops that did not diverge, ``mc_<m>`` (mean) and ``mc_<m>_p95`` for m in :data:`COMPARE_METRICS`
+    (see :func:`loop_metrics`), ``mc_diverged`` (share) and ``mc_share_v_limit`` (share with max|v| <=
+    ``v_limit``).  One batch-last scan per chunk (:func:`jaxdsc.sim.rollout_batch`)."""
+    out: dict[str, dict[str, float]] = {}
+    for label, g in designs.items():
+        r: dict[str, float] = {}
+        nom = sim.rollout(sc.replace(gains=g), record=())
+        for k, v in loop_metrics(nom, sc.config).items():
+            r[f"nominal_{k}"] = float(v)
+        parts: dict[str, list] = {}
+        for c0 in range(0, n, chunk):
+            batch = sample(sc.replace(gains=g), uncertainty, jnp.arange(c0, min(c0 + chunk, n)), seed)
+            for k, v in loop_metrics(sim.rollout_batch(batch, record=()), sc.config).items():
+                parts.setdefault(k, []).append(np.asarray(v))
+        m = {k: np.concatenate(v) for k, v in parts.items()}
+        ok = ~m["diverged"]
+        for k in COMPARE_METRICS:
+            r[f"mc_{k}"] = float(np.mean(m[k][ok])) if ok.any() else math.nan
+            r[f"mc_{k}_p95"] = float(np.percentile(m[k][ok], 95)) if ok.any() else math.nan
+        r["mc_diverged"] = float(np.mean(m["diverged"]))
+        r["mc_share_v_limit"] = float(np.mean(m["max_v"] <= v_limit))
+        out[label] = r
+    return out

@@ -22,9 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import delay, fuzzy, plants
+from . import delay, plants
+from ._checks import check_finite, check_shape, np_value
 from ._pytree import pytree_dataclass, static_field
 from .controller import Gains
+from .controllers import DSC
 from .fuzzy import FuzzyRules
 from .plants import Plant, PlantParams
 from .reference import SumOfSines
@@ -132,13 +134,14 @@ class MeasurementNoise:
 class Scenario:
     """One closed loop: ``plant`` (static), ``params``, ``reference``, ``gains``, initial plant
     state ``x0`` (n,), constant pre-history ``history`` (n,) for t < 0, controller ``init``,
-    static fuzzy ``rules``, optional measurement ``noise`` (None: noise-free, nothing traced)
-    and static ``config``.  Immutable; use ``.replace``.
+    static fuzzy ``rules``, optional measurement ``noise`` (None: noise-free, nothing traced),
+    static ``config`` and the static ``controller`` (:mod:`jaxdsc.controllers`; default the paper's
+    DSC), whose gains type ``gains`` must be.  Immutable; use ``.replace``.
     """
 
     params: PlantParams
     reference: SumOfSines
-    gains: Gains
+    gains: Gains | Any
     x0: Array
     history: Array
     init: ControllerInit
@@ -146,6 +149,7 @@ class Scenario:
     rules: FuzzyRules = static_field()
     noise: MeasurementNoise | None = None
     config: SimConfig = static_field(default_factory=SimConfig)
+    controller: Any = static_field(default=DSC)
 
     @property
     def n(self) -> int:
@@ -169,29 +173,6 @@ class Scenario:
 # ----------------------------------------------------------------------------------------------
 # validation
 # ----------------------------------------------------------------------------------------------
-
-_POSITIVE_GAINS = (
-    "lam", "tau", "gamma", "sigma_theta", "sigma_omega", "sigma_beta", "sigma_c", "sigma_eps",
-    "kappa", "ell", "varsigma", "eps", "c_min",
-)
-
-
-def _np(x: Any) -> np.ndarray:
-    return np.asarray(jax.device_get(x))
-
-
-def _check_shape(name: str, x: Any, shape: tuple[int, ...], batch: tuple[int, ...]) -> None:
-    got = tuple(np.shape(x))
-    want = batch + shape
-    if got != want:
-        raise ValueError(f"{name} has shape {got}, expected {want}" + (" (batch axis first)" if batch else ""))
-
-
-def _check_finite(name: str, x: Any) -> None:
-    a = _np(x)
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite (contains NaN or inf)")
-
 
 def validate_config(cfg: SimConfig) -> None:
     """Check the static settings (dt, horizon, record grid)."""
@@ -230,39 +211,6 @@ def validate(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
     cfg = sc.config
     validate_config(cfg)
     n, q = sc.plant.n, sc.rules.n_rules
-    g = sc.gains
-    shapes = {
-        "lam": (n,), "tau": (n - 1,), "gamma": (n,), "sigma_theta": (n,), "sigma_omega": (n - 1,),
-        "sigma_beta": (), "sigma_c": (), "sigma_eps": (), "kappa": (), "ell": (), "varsigma": (),
-        "eps": (), "P": (n, n), "K": (n,), "c_min": (),
-    }
-    for name in ("gamma", "sigma_theta"):  # one value per approximator, or one per rule (61)
-        if np.shape(getattr(g, name))[len(batch):] == (n, q):
-            shapes[name] = (n, q)
-    for name, shape in shapes.items():
-        _check_shape(f"gains.{name}", getattr(g, name), shape, batch)
-        _check_finite(f"gains.{name}", getattr(g, name))
-    if g.theta0 is not None:
-        _check_shape("gains.theta0", g.theta0, (n, q), batch)
-        _check_finite("gains.theta0", g.theta0)
-    if g.rules is not None:
-        dims = fuzzy.input_dims(n)
-        for part in ("centres", "widths"):
-            arrs = getattr(g.rules, part)
-            if len(arrs) != len(dims):
-                raise ValueError(f"gains.rules.{part} must hold {len(dims)} arrays (ψ_1..ψ_{n}, ψ_Z), got {len(arrs)}")
-            for a, (arr, d) in enumerate(zip(arrs, dims, strict=True)):
-                _check_shape(f"gains.rules.{part}[{a}]", arr, (d, q), batch)
-                _check_finite(f"gains.rules.{part}[{a}]", arr)
-                if part == "widths" and not np.all(_np(arr) > 0):
-                    raise ValueError(f"gains.rules.widths[{a}] must be > 0; allowed range (0, inf)")
-    for name in _POSITIVE_GAINS:
-        a = _np(getattr(g, name))
-        if not np.all(a > 0):
-            raise ValueError(f"gains.{name} must be > 0 (got min {a.min():g}); allowed range (0, inf)")
-    pe = np.linalg.eigvalsh(_np(g.P).reshape((-1, n, n)))
-    if not np.all(pe > 0):
-        raise ValueError("gains.P must be symmetric positive definite (eigenvalues > 0)")
     ini = sc.init
     for name, shape in {"x_hat0": (n,), "theta0": (n, q), "beta0": (), "eps0": (), "omega0": (n - 1,),
                         "c0": (), "phi0": ()}.items():
@@ -271,42 +219,39 @@ def validate(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
                 f"init.theta0 has shape {np.shape(ini.theta0)[len(batch):]}, expected (n, Q) = ({n}, {q}): "
                 f"θ̂ length must equal the rule count Q = {q}"
             )
-        _check_shape(f"init.{name}", getattr(ini, name), shape, batch)
-        _check_finite(f"init.{name}", getattr(ini, name))
-    if not np.all(_np(ini.c0) > 0):
-        raise ValueError("init.c0 (ĉ(0)) must be > 0")
-    if cfg.projection and not np.all(_np(ini.c0) >= _np(g.c_min)):
-        raise ValueError("init.c0 (ĉ(0)) must be >= gains.c_min when the projection is on")
-    _check_shape("x0", sc.x0, (n,), batch)
-    _check_finite("x0", sc.x0)
-    _check_shape("history", sc.history, (n,), batch)
-    _check_finite("history", sc.history)
+        check_shape(f"init.{name}", getattr(ini, name), shape, batch)
+        check_finite(f"init.{name}", getattr(ini, name))
+    sc.controller.validate(sc, batch)  # the gains (and anything else the controller needs)
+    check_shape("x0", sc.x0, (n,), batch)
+    check_finite("x0", sc.x0)
+    check_shape("history", sc.history, (n,), batch)
+    check_finite("history", sc.history)
     hp = sc.params.hysteresis
     for name in ("alpha", "c", "B1"):
-        _check_shape(f"params.hysteresis.{name}", getattr(hp, name), (), batch)
-        _check_finite(f"params.hysteresis.{name}", getattr(hp, name))
-    if not np.all(_np(hp.alpha) > 0):
+        check_shape(f"params.hysteresis.{name}", getattr(hp, name), (), batch)
+        check_finite(f"params.hysteresis.{name}", getattr(hp, name))
+    if not np.all(np_value(hp.alpha) > 0):
         raise ValueError("params.hysteresis.alpha must be > 0")
-    if not np.all(_np(hp.c) > 0):
+    if not np.all(np_value(hp.c) > 0):
         raise ValueError("params.hysteresis.c must be > 0")
-    if not np.all(_np(hp.c) > _np(hp.B1)):
+    if not np.all(np_value(hp.c) > np_value(hp.B1)):
         raise ValueError("params.hysteresis: c must be > B1 (eq. (12))")
     for k, v in sc.params.coeffs.items():
-        _check_finite(f"params.coeffs[{k!r}]", v)
+        check_finite(f"params.coeffs[{k!r}]", v)
     ref = sc.reference
     m = np.shape(ref.amplitude)[len(batch):]
     for name in ("amplitude", "frequency", "phase"):
-        _check_shape(f"reference.{name}", getattr(ref, name), m, batch)
-        _check_finite(f"reference.{name}", getattr(ref, name))
-    _check_shape("reference.offset", ref.offset, (), batch)
-    _check_finite("reference.offset", ref.offset)
+        check_shape(f"reference.{name}", getattr(ref, name), m, batch)
+        check_finite(f"reference.{name}", getattr(ref, name))
+    check_shape("reference.offset", ref.offset, (), batch)
+    check_finite("reference.offset", ref.offset)
     if sc.noise is not None:
-        _check_shape("noise.std", sc.noise.std, (), batch)
-        _check_finite("noise.std", sc.noise.std)
-        if not np.all(_np(sc.noise.std) >= 0):
+        check_shape("noise.std", sc.noise.std, (), batch)
+        check_finite("noise.std", sc.noise.std)
+        if not np.all(np_value(sc.noise.std) >= 0):
             raise ValueError("noise.std must be >= 0; allowed range [0, inf)")
-        _check_shape("noise.key", sc.noise.key, (2,), batch)
-        if _np(sc.noise.key).dtype != np.uint32:
+        check_shape("noise.key", sc.noise.key, (2,), batch)
+        if np_value(sc.noise.key).dtype != np.uint32:
             raise ValueError("noise.key must be a uint32 PRNG key (jax.random.PRNGKey(seed))")
     check_delays(sc, batch)
 
@@ -341,7 +286,7 @@ def check_delays(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
     plant = sc.plant
     if plant.n_disc + plant.n_dist == 0:
         return
-    lo, hi = (_np(x) for x in delay_range(sc.params.coeffs, plant, sc.config.steps, float(sc.config.dt), len(batch)))
+    lo, hi = (np_value(x) for x in delay_range(sc.params.coeffs, plant, sc.config.steps, float(sc.config.dt), len(batch)))
     names = [f"discrete delay {j}" for j in range(plant.n_disc)] + [
         f"distributed delay {k}" for k in range(plant.n_dist)
     ]
@@ -393,7 +338,7 @@ def stack(scenarios: list[Scenario]) -> Scenario:
         if jax.tree.structure(s) != t0:
             raise ValueError(
                 f"stack: scenario {i} differs from scenario 0 in its static parts "
-                "(plant, rules, config) or tree structure; only array values may differ"
+                "(plant, rules, config, controller) or tree structure; only array values may differ"
             )
         shapes = [np.shape(x) for x in jax.tree.leaves(s)]
         if shapes != shapes0:

@@ -4,7 +4,8 @@ One step (fixed-step explicit RK4, step h):
 
 1. write the node sample of the delayed signals into the ring buffer (write first: XLA then updates it in place);
 2. at each RK stage (t_k, t_k + h/2, t_k + h/2, t_k + h): read the delayed values at the stage
-   time, evaluate the controller (observer states -> z_i, filters, v), the hysteresis
+   time, evaluate the scenario's controller (:mod:`jaxdsc.controllers`; the paper's DSC: observer
+   states -> z_i, filters, v), the hysteresis
    φ = c v + H(u_k, v_k -> v) exactly (S-2), the plant, observer and adaptive derivatives;
 3. RK4 combine, clamp ĉ (S-8 projection), accumulate the cost integrals, check divergence
    (a diverged trajectory is frozen and flagged, never NaN), and every ``stride`` steps
@@ -25,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _ops, controller, delay, hysteresis, plants
+from . import _ops, delay, hysteresis, plants
 from ._pytree import pytree_dataclass
 from .controller import ControllerState
 from .scenario import Scenario, SimConfig, as_float, batch_shape, history_length, validate
@@ -34,10 +35,13 @@ Array = jax.Array
 
 TAPE_CHUNK = 500  # steps per recomputed segment of the tape reverse mode (see _tape_scan)
 
-RECORD_FIELDS = (
+RECORD_FIELDS = (  # the default record: everything the paper's DSC has
     "t", "y", "yr", "z1", "x", "x_hat", "v", "phi", "c_hat", "beta1_hat", "eps1_hat",
     "theta_hat_norm", "z", "alpha", "omega_hat", "valid",
 )
+ALL_RECORD_FIELDS = RECORD_FIELDS + ("pid_integral",)  # every field a Result can hold
+# the fields every controller has; the others come from the controller (``record_fields``)
+LOOP_FIELDS = ("t", "y", "yr", "z1", "x", "v", "phi", "valid")
 
 
 @pytree_dataclass
@@ -65,11 +69,12 @@ class Integrals:
 
 @pytree_dataclass
 class Dyn:
-    """The integrated state: plant x (n,), cumulative integrals F (n_dist,), controller states."""
+    """The integrated state: plant x (n,), cumulative integrals F (n_dist,), controller states
+    (the controller's own pytree, e.g. :class:`~jaxdsc.controller.ControllerState`)."""
 
     x: Array
     F: Array
-    ctrl: ControllerState
+    ctrl: ControllerState | Any
 
 
 @pytree_dataclass
@@ -96,8 +101,10 @@ class Result:
     t (R,) s; y, yr, z1, v, phi, c_hat, beta1_hat, eps1_hat (R,); x, x_hat, z (R, n);
     theta_hat_norm (R, n) = ||θ̂_i||_2; alpha (R, n-1) DSC filter outputs; omega_hat (R, n-1);
     valid (R,) False after divergence (values there are the frozen last state);
-    diverged () bool; t_diverged () s (inf if not diverged); integrals: :class:`Integrals`.
-    Fields not requested by ``record`` are None.
+    pid_integral (R,) the PID's integral term; diverged () bool; t_diverged () s (inf if not
+    diverged); integrals: :class:`Integrals`.  Fields not requested by ``record``, and the
+    controller fields (x_hat .. omega_hat, pid_integral) the scenario's controller does not have,
+    are None.
     """
 
     diverged: Array
@@ -119,6 +126,7 @@ class Result:
     alpha: Array | None = None
     omega_hat: Array | None = None
     valid: Array | None = None
+    pid_integral: Array | None = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -144,30 +152,10 @@ def _delays(sc: Scenario, t: Array) -> Array:
     return plants.delays(sc.plant, sc.params.coeffs, t, _batch(sc))
 
 
-def _ctrl_init(sc: Scenario, y: Array, t: Array) -> ControllerState:
-    """Controller state at t = 0 with α_i(0) = α_{i,d}(0) (51)."""
-    ini = sc.init
-    cs = ControllerState(
-        x_hat=ini.x_hat0,
-        alpha=jnp.zeros((sc.n - 1,) + _batch(sc), ini.x_hat0.dtype),
-        theta=ini.theta0 if sc.gains.theta0 is None else sc.gains.theta0,  # θ̂(0) may be a design parameter
-        beta=ini.beta0,
-        eps=ini.eps0,
-        omega=ini.omega0,
-        c_hat=ini.c0,
-    )
-    _, aux = controller.control(
-        sc.gains, sc.rules, cs, y, sc.reference.value(t), sc.reference.derivative(t), init=True
-    )
-    return cs.replace(alpha=aux.alpha)
-
-
-def _control_at(sc: Scenario, dyn: Dyn, t: Array, noise: Array | None) -> tuple[Array, controller.Aux]:
+def _control_at(sc: Scenario, dyn: Dyn, t: Array, noise: Array | None) -> tuple[Array, Any]:
     """Control law at time t; the controller sees the measured output y + noise."""
     y = dyn.x[0] if noise is None else dyn.x[0] + noise
-    return controller.control(
-        sc.gains, sc.rules, dyn.ctrl, y, sc.reference.value(t), sc.reference.derivative(t)
-    )
+    return sc.controller.output(sc, dyn.ctrl, y, t)
 
 
 def measurement_noise(sc: Scenario, k: Array) -> Array | None:
@@ -200,7 +188,7 @@ def init_state(sc: Scenario) -> SimState:
     n_dist = sc.plant.n_dist
     n0 = measurement_noise(sc, jnp.zeros((), jnp.int32))
     y0 = sc.x0[0] if n0 is None else sc.x0[0] + n0
-    dyn = Dyn(x=sc.x0, F=jnp.zeros((n_dist,) + b, dtype), ctrl=_ctrl_init(sc, y0, t0))
+    dyn = Dyn(x=sc.x0, F=jnp.zeros((n_dist,) + b, dtype), ctrl=sc.controller.init(sc, y0, t0))
     v0, _ = _control_at(sc, dyn, t0, n0)
     hp = sc.params.hysteresis
     u0 = sc.init.phi0 - hp.c * v0  # φ(v(0)) = φ_0 (A11)
@@ -225,9 +213,10 @@ def init_state(sc: Scenario) -> SimState:
 def _derivative(
     sc: Scenario, a: Array, noise: Array | None, t: Array, loc: tuple[Array, Array, Array],
     node_sig: Array, dyn: Dyn, u_ref: Array, v_ref: Array,
-) -> tuple[Dyn, tuple[Array, controller.Aux, Array]]:
+) -> tuple[Dyn, tuple[Array, Any, Array]]:
     """d(dyn)/dt at one RK stage; also returns (v, aux, u_stage).  ``loc`` = (inside, w_in, past)
-    of the stage's delayed reads (:func:`_read_stages`); ``noise``: this step's noise on y."""
+    of the stage's delayed reads (:func:`_read_stages`); ``noise``: this step's noise on y;
+    ``a``: the controller's per-run constants (``controller.prepare``)."""
     plant, p = sc.plant, sc.params
     x, F = dyn.x, dyn.F
     sig = delay.combine(*loc, node_sig, _signals(sc, x, F))
@@ -241,7 +230,7 @@ def _derivative(
     d = Dyn(
         x=_lead(plants.rhs(plant, p, x, phi, xd, integrals), plant.n, _batch(sc)),  # eq. (1) / (74)
         F=_lead(plant.m(p.coeffs, x), plant.n_dist, _batch(sc)),
-        ctrl=controller.derivatives(sc.gains, dyn.ctrl, aux, y, v, sc.init.c0, a, cfg.projection, cfg.smooth_chat),
+        ctrl=sc.controller.derivatives(sc, a, dyn.ctrl, aux, y, v),
     )
     return d, (v, aux, u)
 
@@ -343,8 +332,7 @@ def _advance(
     new = jax.tree.map(
         lambda y0, a1, a2, a3, a4: y0 + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4), dyn0, k1, k2, k3, k4
     )
-    if cfg.projection:  # S-8: clamp ĉ <- max(ĉ, ĉ_min) after every step
-        new = new.replace(ctrl=new.ctrl.replace(c_hat=jnp.maximum(new.ctrl.c_hat, sc.gains.c_min)))
+    new = new.replace(ctrl=sc.controller.project(sc, new.ctrl))  # e.g. the ĉ projection (S-8)
     # cost integrals at node k (left-point rule)
     z1 = dyn0.x[0] - sc.reference.value(t)  # true tracking error (the controller sees y + noise)
     late = t >= cfg.transient_time
@@ -369,7 +357,7 @@ def _advance(
         | ~jnp.isfinite(v_k)
         | (_max_abs(new, nb) > bound)
         | (jnp.abs(v_k) > bound)
-        | (new.ctrl.c_hat <= 0)
+        | sc.controller.invalid(new.ctrl)
     )
     now = bad & ~s.diverged
     frozen = s.diverged | bad
@@ -393,25 +381,17 @@ def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Arra
     dyn = s.dyn
     v, aux = _control_at(sc, dyn, t, measurement_noise(sc, s.k))
     u = hysteresis.segment(s.u, s.v_prev, v, sc.params.hysteresis, sc.config.stroke_width)
-    cs = dyn.ctrl
     allf = {
         "t": jnp.broadcast_to(t, s.diverged.shape),
         "y": dyn.x[0],
         "yr": sc.reference.value(t),
         "z1": dyn.x[0] - sc.reference.value(t),  # true tracking error
         "x": dyn.x,
-        "x_hat": cs.x_hat,
         "v": v,
         "phi": hysteresis.output(u, v, sc.params.hysteresis),
-        "c_hat": cs.c_hat,
-        "beta1_hat": cs.beta,
-        "eps1_hat": cs.eps,
-        "theta_hat_norm": jnp.sqrt(jnp.stack([_ops.sum0(th * th) for th in cs.theta])),
-        "z": aux.z,
-        "alpha": cs.alpha,
-        "omega_hat": cs.omega,
         "valid": ~s.diverged,
     }
+    allf.update(sc.controller.observe(dyn.ctrl, aux))
     out = {}
     for f in fields:
         val = allf[f]
@@ -452,7 +432,7 @@ def simulate(
 
     ``sc`` must already be validated (see :func:`rollout`).  Shapes: see :class:`Result`.
     """
-    return _run(sc, controller.c_law_gain(sc.gains), record, v_limit, checkpoint, levels, v_soft, chunk)
+    return _run(sc, sc.controller.prepare(sc.gains), record, v_limit, checkpoint, levels, v_soft, chunk)
 
 
 def to_batch_last(batch: Scenario) -> Scenario:
@@ -475,7 +455,7 @@ def simulate_batch(
     quantity is a contiguous (B,) vector and component axes lead, which XLA fuses into far fewer,
     larger loops than the vmapped batch-first layout.  Result fields have the leading batch axis.
     """
-    a = jax.vmap(controller.c_law_gain)(batch.gains)
+    a = jax.vmap(batch.controller.prepare)(batch.gains)
     res = _run(to_batch_last(batch), a, record, v_limit, checkpoint, levels, v_soft, chunk)
     # records are (R, ..., B) -> (B, R, ...); per-trajectory fields are already (B,)
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0) if x.ndim >= 2 else x, res)
@@ -494,10 +474,11 @@ def _run(
     cfg: SimConfig = sc.config
     if checkpoint not in (False, True, "tape", "nested"):
         raise ValueError(f"checkpoint must be False, True, 'tape' or 'nested' (got {checkpoint!r})")
-    fields = tuple(record or ())
-    bad = set(fields) - set(RECORD_FIELDS)
+    bad = set(record or ()) - set(ALL_RECORD_FIELDS)
     if bad:
-        raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(RECORD_FIELDS)}")
+        raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(ALL_RECORD_FIELDS)}")
+    have = set(LOOP_FIELDS) | set(sc.controller.record_fields)
+    fields = tuple(f for f in record or () if f in have)  # the others stay None
     s0 = init_state(sc)
     safe = s0.dyn
     v_limit = jnp.asarray(v_limit, sc.x0.dtype)
@@ -708,7 +689,7 @@ def simulate_batch_jvp(
     def setup(g: Any) -> tuple:
         s0 = init_state(sc.replace(gains=last(g)))
         # aux: k, flags and the buffer (the history does not depend on the gains)
-        return (last(g), jax.vmap(controller.c_law_gain)(g), s0.dyn, (s0.dyn, s0.u, s0.v_prev, s0.acc)), s0
+        return (last(g), jax.vmap(sc.controller.prepare)(g), s0.dyn, (s0.dyn, s0.u, s0.v_prev, s0.acc)), s0
 
     (gl, a, safe, fl), (dgl, da, dsafe, dfl), s0 = along(setup, (batch.gains,), (dgains,), has_aux=True)
     n_dir = jax.tree.leaves(dgains)[0].shape[0]

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import fuzzy, sim
+from . import controllers, fuzzy, sim
 from ._pytree import pytree_dataclass
 from .controller import Gains
 from .scenario import Scenario, SimConfig, as_float, broadcast
@@ -137,24 +137,10 @@ def _cost(res: sim.Result, w: CostWeights, cfg: SimConfig) -> tuple[Array, dict[
 # parametrisation
 # ----------------------------------------------------------------------------------------------
 
-DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
-    "lam": (1.0, 1000.0),
-    "tau": (1e-3, 2.0),
-    "gamma": (1e-3, 100.0),
-    "sigma_theta": (1e-3, 10.0),
-    "sigma_omega": (1e-3, 10.0),
-    "sigma_beta": (1e-3, 10.0),
-    "sigma_c": (1e-3, 10.0),
-    "sigma_eps": (1e-3, 10.0),
-    "kappa": (1e-3, 10.0),
-    "ell": (1e-2, 10.0),
-    "varsigma": (1e-6, 1.0),
-    "K": (0.1, 100.0),
-    # floor of the ĉ projection (S-8): v = N/ĉ is at most |N|/ĉ_min, so ĉ_min bounds the start-up
-    # peak of v.  Its upper bound must stay <= ĉ(0) (5 in yue2017); :func:`optimize` checks it.
-    "c_min": (0.05, 2.5),
-}
-DEFAULT_TUNED = ("lam", "tau", "gamma", "sigma_theta", "sigma_beta", "sigma_c", "sigma_eps")
+# tuning bounds of the adaptive designs' gains and the default tuned set (:mod:`jaxdsc.controllers`
+# holds them with every controller's own; GainSpace accepts the gains of any controller)
+DEFAULT_BOUNDS: dict[str, tuple[float, float]] = controllers.ADAPTIVE_BOUNDS
+DEFAULT_TUNED = controllers.ADAPTIVE_TUNED
 ALL_GAINS = tuple(DEFAULT_BOUNDS)  # every positive gain with tuning bounds (17 scalars for n = 2)
 # design parameters beyond the gains (see GainSpace): the rule base, shared by every input ("rules")
 # or per approximator and input ("rules_input"), and θ̂(0) ("theta0")
@@ -169,6 +155,17 @@ LADDER: dict[str, dict[str, Any]] = {
     # + per-input rules of every approximator (2 Q Σ d_a = 70) and per-rule γ_i, σ̄_i (2 n Q)
     "d125": {"names": ALL_GAINS + ("rules_input", "theta0"), "per_rule": True},
 }
+
+
+def default_names(controller: Any) -> tuple[str, ...]:
+    """The design parameters tuned by default (the tuning CLI's ``--tune``) for a controller (an
+    object of :mod:`jaxdsc.controllers` or its name): for the adaptive designs the default gains, the
+    observer gain K and the shared rule base (without τ for backstepping, which has no filters);
+    for PID its ``default_tuned``."""
+    ctrl = controllers.get(controller) if isinstance(controller, str) else controller
+    if ctrl.name == "pid":
+        return tuple(ctrl.default_tuned)
+    return tuple(ctrl.default_tuned) + ("K", "rules")
 
 
 RULE_MIN_SPACING = 1e-3  # tuned centres stay at least this far apart (distinct even in float32)
@@ -225,7 +222,7 @@ class GainSpace:
     per_rule: bool = False
 
     def __post_init__(self) -> None:
-        allowed = set(DEFAULT_BOUNDS) | set(DESIGN_EXTRAS)
+        allowed = set(controllers.ALL_BOUNDS) | set(DESIGN_EXTRAS)
         for nme in self.names:
             if nme not in allowed:
                 raise ValueError(f"cannot tune {nme!r}; tunable: {sorted(allowed)}")
@@ -234,7 +231,7 @@ class GainSpace:
         if "rules" in self.names and "rules_input" in self.names:
             raise ValueError("tune either 'rules' (one shared rule base) or 'rules_input' (per input), not both")
         for nme, lo, hi in self.bounds:
-            if nme not in DEFAULT_BOUNDS:
+            if nme not in controllers.ALL_BOUNDS:
                 raise ValueError(f"bounds for unknown gain {nme!r}")
             if not (0 < lo < hi and math.isfinite(hi)):
                 raise ValueError(f"bounds for {nme!r} must satisfy 0 < lo < hi < inf (got {lo}, {hi})")
@@ -254,7 +251,7 @@ class GainSpace:
         for nme, lo, hi in self.bounds:
             if nme == name:
                 return lo, hi
-        return DEFAULT_BOUNDS[name]
+        return controllers.ALL_BOUNDS[name]
 
     def explicit(self, sc: Scenario) -> Scenario:
         """``sc`` (one scenario or a stacked batch) with the design parameters this space tunes
@@ -327,8 +324,14 @@ class GainSpace:
         return int(sum(np.size(v) for v in jax.tree.leaves(u)))
 
     def check(self, batch: Scenario) -> None:
-        """Raise ValueError if a gain inside its bounds could break ``batch``'s invariants:
-        ĉ_min's upper bound must not exceed ĉ(0) (the projection starts inside [ĉ_min, ∞))."""
+        """Raise ValueError if ``batch``'s controller does not have a tuned parameter, or if a gain
+        inside its bounds could break ``batch``'s invariants: ĉ_min's upper bound must not exceed
+        ĉ(0) (the projection starts inside [ĉ_min, ∞))."""
+        ctrl = batch.controller
+        tunable = [b[0] for b in ctrl.bounds] + (list(DESIGN_EXTRAS) if isinstance(batch.gains, Gains) else [])
+        bad = [nme for nme in self.names if nme not in tunable]
+        if bad:
+            raise ValueError(f"controller {ctrl.name!r} has no tunable {bad}; tunable: {tunable}")
         if "c_min" in self.names and batch.config.projection:
             hi = self.bound("c_min")[1]
             c0 = float(np.min(np.asarray(batch.init.c0)))
@@ -988,13 +991,13 @@ def gains_to_dict(g: Gains) -> dict[str, Any]:
     return out
 
 
-def gains_from_dict(d: Mapping[str, Any], like: Gains) -> Gains:
+def gains_from_dict(d: Mapping[str, Any], like: Any) -> Any:
     """Inverse of :func:`gains_to_dict` (missing fields are taken from ``like``)."""
     known = {f.name for f in dataclasses.fields(like)}
     bad = set(d) - known
     if bad:
         raise ValueError(f"unknown gain field(s) {sorted(bad)}")
-    dtype = jnp.asarray(like.lam).dtype
+    dtype = jnp.asarray(jax.tree.leaves(like)[0]).dtype
     ch: dict[str, Any] = {}
     for k, v in d.items():
         if k == "rules":
@@ -1012,3 +1015,47 @@ def design_dict(space: GainSpace, g: Gains) -> dict[str, Any]:
     base ('rules'/'rules_input') and θ̂(0)."""
     full = gains_to_dict(g)
     return {n: full["rules" if n in ("rules", "rules_input") else n] for n in space.names}
+
+
+def tune_design(
+    sc: Scenario,
+    uncertainty: Any = None,
+    budget_s: float | None = 60.0,
+    batch: int = 8,
+    horizon: float = 5.0,
+    dt: float = 5e-4,
+    seed: int = 0,
+    names: tuple[str, ...] | None = None,
+    bounds: tuple[tuple[str, float, float], ...] = (),
+    method: str = "cmaes",
+    patience: int = 20,
+    iters: int = 10**6,
+    weights: CostWeights | None = None,
+) -> tuple[Any, dict[str, Any]]:
+    """Tune the design of ``sc``'s controller as the tuning CLI does by default, in one call.
+
+    Training set: ``batch`` plants drawn from ``uncertainty`` (a :class:`~jaxdsc.montecarlo.Uncertainty`)
+    with ``seed``, or the nominal plant alone when ``uncertainty`` is None; ``horizon`` s at step ``dt``.
+    names: the tuned parameters (default :func:`default_names` of the controller); bounds: overrides of
+    their tuning bounds; method: :func:`make_method` name (CMA-ES with σ0 = 0.5 and the default
+    population; (1+1)-ES with scale 0.5; Adam / L-BFGS with their defaults); budget_s, patience, iters:
+    when to stop (:func:`optimize`).  Returns (the best design's gains, info: names, d, iterations,
+    wall_s, compile_s, train_cost_start, train_cost_best), the gains as full gains of ``sc`` (unbatched).
+    """
+    from . import montecarlo  # studies layer: sampling the training plants
+
+    train_sc = as_float(sc.with_config(dt=dt, t_final=horizon))
+    if uncertainty is None:
+        train = jax.tree.map(lambda x: jnp.asarray(x)[None], train_sc)
+    else:
+        train = montecarlo.sample(train_sc, uncertainty, jnp.arange(batch), seed)
+    space = GainSpace(names=names or default_names(sc.controller), bounds=bounds)
+    train = space.explicit(train)
+    base = jax.tree.map(lambda x: x[0], train.gains)
+    kw = {"cmaes": {"sigma0": 0.5, "popsize": None, "seed": seed}, "random": {"scale": 0.5, "seed": seed}}
+    st = optimize(space, train, as_float(weights if weights is not None else CostWeights()), iters=iters,
+                  method=make_method(method, **kw.get(method, {})), budget_s=budget_s, patience=patience)
+    info = {"names": list(space.names), "d": space.size(st.best_u), "iterations": st.it,
+            "wall_s": round(st.wall_s, 1), "compile_s": round(st.compile_s, 1),
+            "train_cost_start": st.history[0]["cost"], "train_cost_best": st.best_cost}
+    return space.to_gains(st.best_u, base), info

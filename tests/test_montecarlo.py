@@ -417,3 +417,18 @@ def test_cli_spearman_and_bad_inputs(tmp_path, sc):
     r = subprocess.run([sys.executable, str(ROOT / "tuning" / "monte_carlo.py"), "--help"], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0 and "--resume" in r.stdout and "--stop-after-chunks" not in r.stdout
+
+
+def test_cli_controller_option(tmp_path):
+    """--controller runs the study for that controller ('paper' = its preset gains); a gains.json made for
+    another controller is refused by name."""
+    cli = _cli()
+    args = ["--n", "4", "--chunk", "4", "--t-final", str(T_FINAL), "--dt", str(DT), "--envelope-dt", "0.01",
+            "--keep-worst", "1", "--keep-random", "2", "-q", "--controller", "pid"]
+    g = tmp_path / "g.json"
+    g.write_text(json.dumps({"controller": "pid", "tuned": {"kp": 300.0}}))
+    assert cli.main(args + ["--gains", str(g), "--out", str(tmp_path / "pid")]) == 0
+    doc = json.loads((tmp_path / "pid" / "summary.json").read_text())
+    assert doc["study"]["controller"] == "pid" and set(doc["designs"]) == {"paper", "tuned"}
+    g.write_text(json.dumps({"tuned": {"lam": [250.0, 280.0]}}))  # written by the tuner for DSC (no 'controller')
+    assert cli.main(args + ["--gains", str(g), "--out", str(tmp_path / "bad")]) == 2

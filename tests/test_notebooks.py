@@ -27,7 +27,8 @@ pytest.importorskip("ipykernel")
 ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
 NOTEBOOKS = sorted(NB_DIR.glob("*.ipynb"))
-EXPECTED = ("00_reproduce_yue2017.ipynb", "01_tune_gains.ipynb", "02_monte_carlo.ipynb", "03_custom_plant.ipynb")
+EXPECTED = ("00_reproduce_yue2017.ipynb", "01_tune_gains.ipynb", "02_monte_carlo.ipynb", "03_custom_plant.ipynb",
+            "04_controllers.ipynb")
 CELL_TIMEOUT = 600  # seconds per cell: generous, a cold gradient compile on a busy 2-core machine takes ~1 min
 WORKERS = int(os.environ.get("JAXDSC_NB_WORKERS") or max(1, min(2, os.cpu_count() or 1)))
 # Quick mode runs tiny horizons, so compile time is nearly all the cost: ask XLA for cheaper code generation

@@ -13,6 +13,7 @@ import math
 import pickle
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -187,7 +188,8 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
         assert opt in text, opt
     # the defaults a new user gets: the setting benchmarks/RESULTS.md "defaults" measured as reproducible
     args = cli.build_parser().parse_args([])
-    assert args.method == "cmaes" and args.tune == cli.DEFAULT_TUNE and "rules" in args.tune and "K" in args.tune
+    assert args.method == "cmaes" and args.controller == "dsc" and args.tune is None
+    assert cli.default_tune(args.controller) == cli.DEFAULT_TUNE and "rules" in cli.DEFAULT_TUNE and "K" in cli.DEFAULT_TUNE
 
 
 def test_init_fine_tunes_from_an_earlier_run(full_run: Path, tmp_path: Path,
@@ -235,3 +237,25 @@ def test_cmaes_with_rules_budget_and_resume_refusal(tmp_path: Path) -> None:
     with pytest.raises(cli.SettingsError, match="method"):
         cli.run(cli.build_parser().parse_args([*args[:-6], "--method", "random", "--budget-s", "0.5", "--iters", "50",
                                                "--out", str(out), "--resume"]))
+
+
+@pytest.mark.parametrize("controller", ["backstepping", "pid"])
+def test_controller_option_tunes_that_controller(tmp_path: Path, controller: str,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """--controller selects the controller; --tune defaults to its own names (tune.default_names), the run
+    writes them and the held-out cost into gains.json, a name it lacks is refused, and resuming under another
+    controller is refused by name."""
+    out = tmp_path / controller
+    args = ["--method", "cmaes", "--popsize", "4", "--horizon", "0.2", "--dt", "5e-4", "--batch", "2",
+            "--eval-horizon", "0.2", "--eval-batch", "2", "--iters", "2", "-q", "--controller", controller]
+    assert cli.main([*args, "--out", str(out)]) == 0
+    doc = _json(out / "gains.json")
+    from jaxdsc import tune
+
+    assert doc["controller"] == controller and doc["tuned_names"] == list(tune.default_names(controller))
+    assert np.isfinite(doc["costs"]["heldout"]["tuned"]["cost"])
+    capsys.readouterr()
+    assert cli.main([*args, "--tune", "tau", "--out", str(tmp_path / "bad")]) == 2
+    assert "has no tunable ['tau']" in capsys.readouterr().err
+    assert cli.main([*args[:-2], "--iters", "3", "--resume", "--out", str(out)]) == 2
+    assert "controller" in capsys.readouterr().err

@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--preset", default="yue2017", help="jaxdsc.presets name (yue2017, yue2017-literal, third_order)")
+    p.add_argument("--controller", choices=("dsc", "backstepping", "pid"), default="dsc",
+                   help="dsc: the paper's design; backstepping: exact virtual-control derivatives by AD; pid: the "
+                        "PID baseline (jaxdsc.controllers); 'paper' is then the preset's gains for it")
     p.add_argument("--gains", type=Path, default=None, metavar="FILE",
                    help="gains.json from the tuner: its 'tuned' entry (a dict of Gains fields; missing fields "
                         "keep the paper's values) is compared with the preset's gains")
@@ -355,7 +358,7 @@ def plot_scatter(path: Path, fmt: str, cols: dict[str, np.ndarray], metrics: dic
 # ----------------------------------------------------------------------------------------------
 
 
-def _load_gains(path: Path, like: Any, preset: str) -> Any:
+def _load_gains(path: Path, like: Any, preset: str, controller: str = "dsc") -> Any:
     from jaxdsc.tune import gains_from_dict
 
     try:
@@ -366,6 +369,9 @@ def _load_gains(path: Path, like: Any, preset: str) -> Any:
     if isinstance(doc, dict) and isinstance(doc.get("preset"), str) and doc["preset"] != preset:
         print(f"{PROG}: warning: --gains {path} was tuned on preset {doc['preset']!r}, not {preset!r}",
               file=sys.stderr)
+    made_for = doc.get("controller", "dsc") if isinstance(doc, dict) and "tuned" in doc else controller
+    if made_for != controller:
+        raise ValueError(f"--gains {path} holds gains of controller {made_for!r}; pass --controller {made_for}")
     if not isinstance(tuned, dict):
         raise ValueError(f"--gains {path}: expected an object with a 'tuned' entry holding a dict of gain fields")
     try:
@@ -427,7 +433,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # scenario, designs, uncertainty --------------------------------------------------------
     try:
-        sc = presets.get(args.preset)
+        sc = presets.get(args.preset, controller=args.controller)
         if args.noise > 0:
             sc = sc.with_noise(args.noise, args.seed)
         changes: dict[str, Any] = {}
@@ -449,7 +455,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"{e} (record_dt is the envelope grid: --envelope-dt)") from e
         designs = {"paper": sc.gains}
         if args.gains is not None:
-            designs["tuned"] = _load_gains(args.gains, sc.gains, args.preset)
+            designs["tuned"] = _load_gains(args.gains, sc.gains, args.preset, args.controller)
         unc = mc.Uncertainty.load(str(args.uncertainty)) if args.uncertainty else mc.default_uncertainty()
     except (ValueError, OSError) as e:
         return fail(str(e))
@@ -596,7 +602,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     summary = {
         "study": {
-            "preset": args.preset, "n": n, "chunk": chunk, "seed": args.seed, "dt": sc.config.dt,
+            "preset": args.preset, "controller": args.controller, "n": n, "chunk": chunk, "seed": args.seed, "dt": sc.config.dt,
             "t_final": sc.config.t_final, "transient": sc.config.transient_time, "envelope_dt": sc.config.record_dt,
             "n_records": n_rec, "processes": jax.process_count(), "noise_std": args.noise,
             "noise_dt": sc.config.noise_dt if args.noise > 0 else None,

@@ -65,6 +65,16 @@ METHODS = ("adam", "lbfgs", "cmaes", "random")
 # penalty's wall again and again.  Held-out costs still vary across seeds for every method (7x for CMA-ES).
 DEFAULT_METHOD = "cmaes"
 DEFAULT_TUNE = DEFAULT_TUNED + ("K", "rules")  # the library's default gains, the observer gain and the rule base
+CONTROLLERS = ("dsc", "backstepping", "pid")
+
+
+def default_tune(controller: str) -> tuple[str, ...]:
+    """--tune's default for --controller (jaxdsc.tune.default_names)."""
+    from jaxdsc import tune
+
+    return tune.default_names(controller)
+
+
 FORMAT = 1
 CHECKPOINT = "checkpoint.pkl"
 LOG = "log.jsonl"
@@ -78,7 +88,7 @@ RECORD = ("t", "z1", "v", "valid")
 # Settings that define the sequence of iterates: a resumed run must match them exactly.
 TRAIN_KEYS = ("preset", "batch", "horizon", "dt", "seed", "weights", "tune", "lr", "mode", "objective", "patience",
               "schedule_iters", "clip", "heldout_seed_offset", "init", "method", "method_options", "budget_s",
-              "per_rule")
+              "per_rule", "controller")
 
 # CLI option -> CostWeights field
 WEIGHT_OPTIONS = {"w_track": "track", "w_late": "late", "w_effort": "effort", "w_chatter": "chatter",
@@ -105,9 +115,10 @@ def _smooth_widths(text: str) -> tuple[float, float]:
 
 
 def _gain_names(text: str) -> tuple[str, ...]:
-    from jaxdsc.tune import DEFAULT_BOUNDS, DESIGN_EXTRAS
+    from jaxdsc.controllers import ALL_BOUNDS
+    from jaxdsc.tune import DESIGN_EXTRAS
 
-    allowed = tuple(DEFAULT_BOUNDS) + DESIGN_EXTRAS
+    allowed = tuple(ALL_BOUNDS) + DESIGN_EXTRAS
     names = [s.strip() for s in text.split(",") if s.strip()]
     if not names:
         raise argparse.ArgumentTypeError("give at least one gain name")
@@ -116,7 +127,7 @@ def _gain_names(text: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(f"cannot tune {', '.join(bad)}; tunable: {', '.join(allowed)}")
     if "rules" in names and "rules_input" in names:
         raise argparse.ArgumentTypeError("tune either 'rules' (one shared rule base) or 'rules_input', not both")
-    # canonical order (gains as in DEFAULT_BOUNDS, then the extras), duplicates dropped
+    # canonical order (gains as in ALL_BOUNDS, then the extras), duplicates dropped
     return tuple(n for n in allowed if n in names)
 
 
@@ -128,7 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
         description=(
-            "Tune the design of the adaptive fuzzy DSC controller (gains, observer gain K, rule base) by CMA-ES "
+            "Tune the design of a controller (default: the paper's adaptive fuzzy DSC, its gains, observer gain K "
+            "and rule base; --controller backstepping or pid) by CMA-ES "
             "(default) or by gradient descent (optax Adam) on the closed-loop cost over a batch of perturbed plants "
             "(jaxdsc.montecarlo.default_uncertainty), then compare the paper's and the tuned gains on the "
             "training batch and on held-out perturbed plants."
@@ -163,10 +175,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "held-out plants get independent streams (jaxdsc.scenario.MeasurementNoise)")
     g.add_argument("--noise-dt", type=_positive_float, default=1e-3, metavar="S",
                    help="sample-and-hold period of the noise (s; a multiple of --dt and --eval-dt)")
-    g.add_argument("--tune", type=_gain_names, default=",".join(DEFAULT_TUNE), metavar="G[,G...]",
-                   help="comma-separated gains and design parameters to tune; tunable: "
-                        f"{','.join(DEFAULT_BOUNDS)} and rules (one shared rule base), rules_input (per approximator "
-                        "and input), theta0")
+    g.add_argument("--controller", choices=CONTROLLERS, default="dsc",
+                   help="dsc: the paper's dynamic surface control; backstepping: the same design with exact "
+                        "virtual-control derivatives (automatic differentiation); pid: a PID baseline "
+                        "(jaxdsc.controllers)")
+    g.add_argument("--tune", type=_gain_names, default=None, metavar="G[,G...]",
+                   help="comma-separated gains and design parameters to tune (default: "
+                        f"{','.join(DEFAULT_TUNE)} for dsc, the same without tau for backstepping, "
+                        f"{','.join(default_tune('pid'))} for pid); tunable for dsc: {','.join(DEFAULT_BOUNDS)} and "
+                        "rules (one shared rule base), rules_input (per approximator and input), theta0; "
+                        "backstepping: the same without tau; pid: kp,ki,kd,tf,kaw,v_max")
 
     c = p.add_argument_group("cost weights (jaxdsc.tune.CostWeights; each term is O(1) for the paper's gains)")
     c.add_argument("--w-track", type=_nonneg_float, default=float(w.track), metavar="W",
@@ -500,7 +518,7 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
         "dt": args.dt,
         "seed": args.seed,
         "weights": {WEIGHT_OPTIONS[k]: float(getattr(args, k)) for k in WEIGHT_OPTIONS},
-        "tune": list(args.tune),
+        "tune": list(args.tune if args.tune is not None else default_tune(args.controller)),
         "lr": args.lr,
         "mode": args.mode,
         "objective": args.objective,
@@ -515,6 +533,7 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
         **({"budget_s": args.budget_s} if args.budget_s is not None else {}),
         **({"per_rule": True} if args.per_rule else {}),
         **({"smooth": list(args.smooth)} if args.smooth is not None else {}),
+        **({"controller": args.controller} if args.controller != "dsc" else {}),
     }
 
 
@@ -553,11 +572,11 @@ def _init_gains_dict(path: Path) -> dict[str, Any]:
 
 
 def _scenario(name: str, dt: float, t_final: float, what: str, noise: float = 0.0, noise_dt: float = 1e-3,
-              seed: int = 0) -> Any:
+              seed: int = 0, controller: str = "dsc") -> Any:
     from jaxdsc import presets, scenario
 
     try:
-        sc = presets.get(name, dt=dt, t_final=t_final)
+        sc = presets.get(name, dt=dt, t_final=t_final, controller=controller)
         if noise > 0:
             sc = sc.with_noise(noise, seed, noise_dt=noise_dt)
         scenario.validate_config(sc.config)
@@ -582,7 +601,7 @@ def _sample(sc: Any, n: int, seed: int, what: str) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jaxdsc import tune
+    from jaxdsc import controllers, tune
     from jaxdsc._io import atomic_write_text
 
     def say(msg: str) -> None:
@@ -620,7 +639,8 @@ def run(args: argparse.Namespace) -> int:
 
     space = tune.GainSpace(names=tuple(settings["tune"]), per_rule=bool(settings.get("per_rule", False)))
     weights = tune.CostWeights(**settings["weights"])
-    train_sc = _scenario(args.preset, args.dt, args.horizon, "training scenario", args.noise, args.noise_dt, args.seed)
+    train_sc = _scenario(args.preset, args.dt, args.horizon, "training scenario", args.noise, args.noise_dt, args.seed,
+                         args.controller)
     paper_gains = train_sc.gains
     if "init" in settings:
         try:
@@ -628,6 +648,10 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as e:
             raise SettingsError(f"--init: {e}") from e
     # where the optimisation (and the baseline) starts, with the tuned extras (rules, θ̂(0)) explicit
+    try:
+        space.check(train_sc)
+    except ValueError as e:
+        raise SettingsError(f"--tune: {e}") from e
     train_sc = space.explicit(train_sc)
     base_gains = train_sc.gains
     try:
@@ -732,7 +756,7 @@ def run(args: argparse.Namespace) -> int:
     say(f"evaluating on the training batch and on {args.eval_batch} held-out plants "
         f"(seed {args.seed + HELDOUT_SEED_OFFSET}, horizon {args.eval_horizon:g} s, dt {args.eval_dt:g} s) ...")
     eval_sc = _scenario(args.preset, args.eval_dt, args.eval_horizon, "evaluation scenario", args.noise, args.noise_dt,
-                        args.seed + HELDOUT_SEED_OFFSET)
+                        args.seed + HELDOUT_SEED_OFFSET, args.controller)
     heldout = _sample(eval_sc.replace(gains=base_gains), args.eval_batch, args.seed + HELDOUT_SEED_OFFSET,
                       "held-out batch")
     # each design's u in the gain space; the batches carry the starting gains (the untuned fields).
@@ -810,12 +834,13 @@ def run(args: argparse.Namespace) -> int:
     all_settings = dict(settings, iters=args.iters, eval_horizon=args.eval_horizon, eval_dt=args.eval_dt,
                         eval_batch=args.eval_batch, eval_seed=args.seed + HELDOUT_SEED_OFFSET,
                         baseline=args.baseline, uncertainty=_uncertainty_dict(), out=str(out),
-                        bounds={n: list(space.bound(n)) if n in tune.DEFAULT_BOUNDS else
+                        bounds={n: list(space.bound(n)) if n in controllers.ALL_BOUNDS else
                                 (list(tune.RULE_WIDTH_BOUNDS) if n.startswith("rules") else None)
                                 for n in space.names})
     doc = {
         "format": FORMAT,
         "preset": args.preset,
+        "controller": args.controller,
         "tuned_names": list(space.names),
         "tuned": tune.gains_to_dict(tuned_gains),
         "paper": tune.gains_to_dict(paper_gains),

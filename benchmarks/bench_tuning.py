@@ -23,7 +23,7 @@ import numpy as np
 from _results import machine, write_section  # noqa: I001
 
 import jaxdsc
-from jaxdsc import montecarlo, presets, scenario, tune
+from jaxdsc import montecarlo, presets, runs, scenario, tune
 
 
 def evaluate_designs(sc: jaxdsc.Scenario, designs: dict[str, jaxdsc.Gains], n: int, seed: int,
@@ -59,15 +59,21 @@ def evaluate_designs(sc: jaxdsc.Scenario, designs: dict[str, jaxdsc.Gains], n: i
     return res
 
 
-def compare_runs(runs: list[str], n: int, seeds: list[int], chunk: int, section: str) -> None:
+def _design(doc: dict, fields: dict, sc: jaxdsc.Scenario, where: str) -> jaxdsc.Gains:
+    """One design of a run's gains.json, read and checked by the library's one reader."""
+    return runs.design_from_fields(runs.tuned_fields({**doc, "tuned": fields}, where, doc.get("controller", "dsc")),
+                                   sc, where).gains
+
+
+def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, section: str) -> None:
     """One row per run folder (its tuned design; the paper's gains once), each on the same held-out
     samples: the evidence table behind the CLI's defaults."""
-    docs = {r: json.loads((Path(r) / "gains.json").read_text()) for r in runs}
+    docs = {r: runs.load_run(r, "--compare") for r in run_dirs}
     presets_used = {d["preset"] for d in docs.values()}
     if len(presets_used) != 1:
         raise SystemExit(f"--compare: runs of different presets {sorted(presets_used)}")
     sc = scenario.as_float(presets.get(presets_used.pop()))
-    designs = {"paper": sc.gains, **{r: tune.gains_from_dict(d["tuned"], sc.gains) for r, d in docs.items()}}
+    designs = {"paper": sc.gains, **{r: _design(d, d["tuned"], sc, r) for r, d in docs.items()}}
     t0 = time.perf_counter()
     res = {s: evaluate_designs(sc, designs, n, s, chunk) for s in seeds}
     wall = time.perf_counter() - t0
@@ -78,7 +84,7 @@ def compare_runs(runs: list[str], n: int, seeds: list[int], chunk: int, section:
             how, train, its = "the preset's gains", "", ""
         else:
             st, opt = d["settings"], d["optimisation"]
-            method = st.get("method", "adam")  # Adam runs record no method (older checkpoints stay resumable)
+            method = runs.method_of(st)
             # runs written before the method bookkeeping record no d: count the tuned scalars (gains only)
             dim = opt.get("d") or sum(int(np.size(d["tuned"][k])) for k in d["tuned_names"])
             how = (f"{method}, d = {dim}, seed {st['seed']}"
@@ -130,14 +136,14 @@ def main() -> None:
         return
     if not args.run:
         ap.error("give --run DIR or --compare DIR [DIR ...]")
-    d = json.loads((Path(args.run) / "gains.json").read_text())
-    sc = scenario.as_float(presets.get(d["preset"]))
+    d = runs.load_run(args.run, "--run")
+    sc = scenario.as_float(presets.get(d["preset"], controller=d.get("controller", "dsc")))
     designs = {"paper": sc.gains}
     if d.get("start"):  # a run started from an earlier run's gains (optimize_gains.py --init)
-        designs["start (--init)"] = tune.gains_from_dict(d["start"], sc.gains)
-    designs[d["settings"].get("method", "adam")] = tune.gains_from_dict(d["tuned"], sc.gains)
+        designs["start (--init)"] = _design(d, d["start"], sc, args.run)
+    designs[runs.method_of(d["settings"])] = _design(d, d["tuned"], sc, args.run)
     if d.get("baseline"):
-        designs["random search"] = tune.gains_from_dict(d["baseline"], sc.gains)
+        designs["random search"] = _design(d, d["baseline"], sc, args.run)
     M = float(tune.CostWeights().v_limit)
     rows = []
     t0 = time.perf_counter()

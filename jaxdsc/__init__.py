@@ -39,8 +39,8 @@ __all__ = [
     "simulate", "stack", "step", "validate",
 ]
 
-# studies over the loop: tuning (optax, cma), Monte Carlo, analysis and figures (metrics: NumPy
-# only; plotting: Matplotlib, no pyplot state)
-from . import metrics, montecarlo, plotting, tune  # noqa: E402
+# studies over the loop: tuning (optax, cma), Monte Carlo, analysis and figures (metrics, stats: NumPy
+# only; plotting: Matplotlib, no pyplot state), and a tuning run's folder (runs: the CLI's job)
+from . import metrics, montecarlo, plotting, runs, stats, tune  # noqa: E402
 
-__all__ += ["metrics", "montecarlo", "plotting", "tune"]
+__all__ += ["metrics", "montecarlo", "plotting", "runs", "stats", "tune"]

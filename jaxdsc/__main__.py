@@ -6,7 +6,6 @@ Run ``python -m jaxdsc --help`` or ``python -m jaxdsc reproduce --help`` for the
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -16,8 +15,7 @@ import numpy as np
 
 from ._cli import nonneg_float as _nonneg_float
 from ._cli import positive_float as _positive_float
-from ._io import atomic_write_text
-from ._io import json_default as _json_default
+from ._io import atomic_write_text, dumps
 
 PROG = "python -m jaxdsc"
 
@@ -148,7 +146,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     written.append(atomic_write_text(out / "stats.md", "\n".join(md)))
     doc = {"settings": settings, "stats": stats, "files": [p.name for p in written] + ["stats.json"]}
     written.append(atomic_write_text(out / "stats.json",
-                                     json.dumps(doc, indent=2, default=_json_default, allow_nan=False) + "\n"))
+                                     dumps(doc, indent=2) + "\n"))
     say(metrics.format_table(stats))
     for p in written:
         say(f"  wrote {p}")

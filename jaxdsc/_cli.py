@@ -53,3 +53,17 @@ def positive_int(text: str) -> int:
     if x < 1:
         raise argparse.ArgumentTypeError(f"must be an integer >= 1 (got {text!r})")
     return x
+
+
+def int_at_least(lo: int):  # noqa: ANN201
+    """An argparse type: an integer >= ``lo``."""
+    def parse(text: str) -> int:
+        try:
+            x = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if x < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo} (got {x})")
+        return x
+
+    return parse

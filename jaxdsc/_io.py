@@ -7,9 +7,11 @@ A reader never sees a half-written file, and an interrupted write leaves the pre
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import secrets
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -49,14 +51,67 @@ def atomic_write_text(path: str | os.PathLike[str], text: str, encoding: str = "
     return atomic_write_bytes(path, text.encode(encoding))
 
 
-def json_default(x: Any) -> Any:
-    """``json.dumps(default=...)`` hook: NumPy scalars and arrays, and paths."""
-    import numpy as np
-
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
+def jsonable(x: Any) -> Any:
+    """A copy of ``x`` that strict JSON can hold: NumPy / JAX arrays and scalars become Python
+    numbers and lists, paths strings, tuples lists, mapping keys strings, and non-finite floats
+    ``None`` (JSON has no NaN or infinity)."""
+    if isinstance(x, Mapping):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
     if isinstance(x, Path):
         return str(x)
+    if isinstance(x, (str, bool, int)) or x is None:
+        return x
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if hasattr(x, "__array__"):  # NumPy / JAX arrays and scalars
+        import numpy as np
+
+        a = np.asarray(x)
+        return jsonable(a.tolist() if a.ndim else a.item())
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def dumps(doc: Any, indent: int | None = None) -> str:
+    """Strict JSON text of :func:`jsonable` ``(doc)``."""
+    return json.dumps(jsonable(doc), indent=indent, allow_nan=False)
+
+
+class DirectoryInUse(ValueError):
+    """Another process holds the output directory's lock (see :func:`lock_dir`)."""
+
+
+LOCK_FILE = ".lock"
+
+
+@contextlib.contextmanager
+def lock_dir(path: str | os.PathLike[str], what: str = "--out") -> Iterator[Path]:
+    """Hold an exclusive lock on the directory ``path`` (created if missing) for the block.
+
+    One writer per output folder: a second process that asks for the lock while the first
+    holds it gets :class:`DirectoryInUse` at once (no waiting), with the holder's pid in the
+    message.  The lock is an advisory ``flock`` on ``path/.lock``; the operating system drops it
+    when the holder exits, even by ``kill -9``, so a stale lock file never blocks a later run.
+    Where ``fcntl`` is missing (Windows) the block runs unlocked.
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield path
+        return
+    fd = os.open(path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            raise DirectoryInUse(f"{what} {path} is in use by another run (pid {holder}); wait for it to finish "
+                                 f"or choose another {what}") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield path
+    finally:
+        os.close(fd)  # releases the lock

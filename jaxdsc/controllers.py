@@ -119,10 +119,6 @@ def _validate_adaptive(sc: Scenario, batch: tuple[int, ...]) -> None:
     pe = np.linalg.eigvalsh(np_value(g.P).reshape((-1, n, n)))
     if not np.all(pe > 0):
         raise ValueError("gains.P must be symmetric positive definite (eigenvalues > 0)")
-    if not np.all(np_value(sc.init.c0) > 0):
-        raise ValueError("init.c0 (ĉ(0)) must be > 0")
-    if sc.config.projection and not np.all(np_value(sc.init.c0) >= np_value(g.c_min)):
-        raise ValueError("init.c0 (ĉ(0)) must be >= gains.c_min when the projection is on")
 
 
 def _adaptive_observe(cs: Any, aux: Any) -> dict[str, Array]:

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from ._io import jsonable
 from .sim import Result
 
 __all__ = ["extremes", "field_values", "format_table", "max_abs", "rms", "select", "summary", "window_mask"]
@@ -147,16 +148,6 @@ def select(res: Result, index: int | tuple[int, ...]) -> Result:
     return jax.tree.map(lambda a: np.asarray(a)[index], res)
 
 
-def _py(x: Any) -> Any:
-    """JSON-friendly: numpy scalars -> float/bool, arrays -> nested lists, non-finite -> None."""
-    if isinstance(x, np.ndarray) and x.ndim > 0:
-        return [_py(v) for v in x]
-    x = np.asarray(x).item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def summary(res: Result, transient: float | None = None, t_final: float | None = None) -> dict[str, Any]:
     """The statistics reported for a run (S-9, S-12), as a JSON-friendly dict.
 
@@ -187,7 +178,7 @@ def summary(res: Result, transient: float | None = None, t_final: float | None =
     out["n_valid"] = window_mask(res, 0.0, T).sum(axis=_rec_axis(res))
     out["diverged"] = np.asarray(res.diverged, bool)
     out["t_diverged"] = np.asarray(res.t_diverged, np.float64)
-    return {k: _py(v) for k, v in out.items()}
+    return jsonable(out)
 
 
 _ROWS = (

@@ -41,11 +41,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import sim
+from . import sim, stats
 from .controller import Gains
-from .scenario import Scenario, as_float, delay_range, validate
+from .scenario import Scenario, as_float, validate, violations
 
 Array = jax.Array
+_wilson = stats.wilson  # the earlier name
 
 METRICS = ("rms_z1", "rms_z1_late", "max_z1_late", "max_v", "int_v2", "diverged", "t_diverged")
 SUMMARY_METRICS = ("rms_z1", "rms_z1_late", "max_z1_late", "max_v", "int_v2")
@@ -393,19 +394,6 @@ def metrics_from(res: sim.Result, cfg: Any) -> dict[str, Array]:
     }
 
 
-def _wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95 % Wilson score interval for k successes in n trials."""
-    if n == 0:
-        return float("nan"), float("nan")
-    p = k / n
-    den = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / den
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    lo = 0.0 if k == 0 else max(0.0, c - h)
-    hi = 1.0 if k == n else min(1.0, c + h)
-    return lo, hi
-
-
 def summarize(metrics: Mapping[str, np.ndarray]) -> dict[str, Any]:
     """mean and percentiles 5/50/95/99 (NumPy's linear interpolation) and max of each metric
     over the non-diverged samples (None if there are none), the divergence rate with a 95 %
@@ -414,7 +402,7 @@ def summarize(metrics: Mapping[str, np.ndarray]) -> dict[str, Any]:
     n = int(div.size)
     k = int(div.sum())
     out: dict[str, Any] = {"n": n, "n_diverged": k, "divergence_rate": k / max(n, 1),
-                           "divergence_rate_ci95": list(_wilson(k, n))}
+                           "divergence_rate_ci95": list(stats.wilson(k, n))}
     ok = ~div
     for name in SUMMARY_METRICS:
         x = np.asarray(metrics[name], np.float64)[ok]
@@ -497,49 +485,9 @@ def _replicated(sharding: Any) -> Any:
 
 
 def _first_violation(batch: Scenario) -> tuple[int, str] | None:
-    """The first row of a stacked batch (one leading axis) that breaks a range constraint of
-    scenario.validate, and why; None if every row is valid.  Vectorised (NumPy, plus one cached
-    jitted delay scan per plant / horizon / batch width)."""
-    plant, cfg = batch.plant, batch.config
-    b = int(np.shape(batch.x0)[0])
-
-    def first(ok: np.ndarray) -> int:
-        return int(np.flatnonzero(~ok)[0])
-
-    for root in ("params", "reference", "x0", "history", "init"):
-        for leaf in jax.tree.leaves(getattr(batch, root)):
-            fin = np.all(np.isfinite(np.asarray(leaf).reshape(b, -1)), axis=1)
-            if not fin.all():
-                return first(fin), f"a value under {root!r} is not finite"
-    hp = batch.params.hysteresis
-    alpha, c, b1 = (np.asarray(x).reshape(b) for x in (hp.alpha, hp.c, hp.B1))
-    for what, ok in (("params.hysteresis.alpha must be > 0", alpha > 0), ("params.hysteresis.c must be > 0", c > 0),
-                     ("params.hysteresis: c must be > B1 (eq. (12))", c > b1)):
-        if not ok.all():
-            j = first(ok)
-            return j, f"{what} (alpha = {alpha[j]:.6g}, c = {c[j]:.6g}, B1 = {b1[j]:.6g})"
-    c0 = np.asarray(batch.init.c0).reshape(b)
-    if not (c0 > 0).all():
-        return first(c0 > 0), "init.c0 (ĉ(0)) must be > 0"
-    if cfg.projection and hasattr(batch.gains, "c_min"):  # the adaptive designs' ĉ projection (S-8)
-        cmin = np.asarray(batch.gains.c_min).reshape(b, -1)[:, 0]
-        if not (c0 >= cmin).all():
-            return first(c0 >= cmin), "init.c0 (ĉ(0)) must be >= gains.c_min when the projection is on"
-    if plant.n_disc + plant.n_dist == 0:
-        return None
-    lo, hi = (np.asarray(x) for x in delay_range(batch.params.coeffs, plant, cfg.steps, float(cfg.dt), 1))
-    names = [f"discrete delay {j}" for j in range(plant.n_disc)] + [
-        f"distributed delay {k}" for k in range(plant.n_dist)]
-    for j, name in enumerate(names):
-        for ok, what in ((np.isfinite(lo[:, j]) & np.isfinite(hi[:, j]), "is not finite on the time grid"),
-                         (lo[:, j] >= 0, "goes negative on [0, t_final]"),
-                         (hi[:, j] <= plant.max_delay * (1 + 1e-6),
-                          f"is longer than the history buffer (plant.max_delay = {plant.max_delay} s)")):
-            if not ok.all():
-                r = first(ok)
-                return r, (f"{name} of plant {plant.name!r} {what} (range [{lo[r, j]:.4g}, {hi[r, j]:.4g}] s); "
-                           f"allowed range [0, {plant.max_delay}] s")
-    return None
+    """The first row of a stacked batch (one leading axis) that breaks a range constraint, and why
+    (:func:`jaxdsc.scenario.violations`)."""
+    return violations(batch, (int(np.shape(batch.x0)[0]),))
 
 
 def _check_chunk(batch: Scenario, ids: np.ndarray) -> None:
@@ -587,6 +535,27 @@ def study_key(sc: Scenario, designs: Mapping[str, Gains], uncertainty: Uncertain
     for g in designs.values():
         _digest(g, h)
     return h.hexdigest()
+
+
+def _fingerprint(sc: Scenario, designs: Mapping[str, Gains], uncertainty: Uncertainty, settings: Mapping) -> str:
+    """What :func:`study_key` hashes, part by part (digests of the arrays, the settings as they
+    are), as JSON: a refused resume can then name the part that differs."""
+    def digest(tree: Any) -> str:
+        h = hashlib.sha256()
+        _digest(tree, h)
+        return h.hexdigest()[:16]
+
+    parts = {"uncertainty": uncertainty.to_dict(), "config": repr(sc.config), "plant": sc.plant.name,
+             "rules": repr(sc.rules), "controller": sc.controller.name, "designs": list(designs),
+             "x64": bool(jax.config.jax_enable_x64), "scenario values": digest(sc),
+             **{f"gains of {lab!r}": digest(g) for lab, g in designs.items()}, **settings}
+    return json.dumps(parts, sort_keys=True)
+
+
+def _differences(saved: str, now: str, settings: Mapping) -> list[str]:
+    old, new = json.loads(saved), json.loads(now)
+    return [f"{k}: checkpoint {old.get(k)!r}, now {new.get(k)!r}" if k in settings else k
+            for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
 
 
 def run(
@@ -685,16 +654,20 @@ def run(
     settings = {"n": n, "seed": seed, "chunk": chunk, "keep_worst": keep_worst, "keep_random": keep_random,
                 "record": list(rec_keep), "record_all": list(rec_all), "return_params": bool(return_params)}
     key = study_key(sc, designs, uncertainty, settings)
+    parts = _fingerprint(sc, designs, uncertainty, settings)
     n_chunks = -(-n // chunk)
     if state is not None:
         st = {k: np.array(v) for k, v in state.items()}
         if str(st.get("study_key", "")) != key:
-            raise ValueError("state comes from a study with different settings (scenario, gains, uncertainty, "
-                             "n, seed, chunk, keep/record options); cannot resume from it")
+            what = _differences(str(st["study_parts"]), parts, settings) if "study_parts" in st else []
+            raise ValueError("state comes from a study with different settings ("
+                             + ("; ".join(what) or "scenario, gains, uncertainty, n, seed, chunk, keep/record options")
+                             + "); cannot resume from it")
         if not 0 <= int(st["next_chunk"]) <= n_chunks:
             raise ValueError(f"state: next_chunk {int(st['next_chunk'])} is outside [0, {n_chunks}]")
     else:
         st = {"study_key": np.array(key), "next_chunk": np.array(0, np.int64)}
+    st["study_parts"] = np.array(parts)
     random_ids = np.sort(np.random.default_rng(seed + 1).choice(n, size=keep_random, replace=False)) \
         if keep_random else np.zeros(0, np.int64)
     st["random_ids"] = random_ids.astype(np.int64)
@@ -826,6 +799,122 @@ def _study_from_state(st: dict, labels: list[str], n: int, seed: int, chunk: int
     records = {lab: {f: st[f"all/{lab}/{f}"] for f in rec_all} for lab in labels} if rec_all else {}
     return Study(labels=labels, metrics=metrics, summary=summary, kept=kept, n=n, seed=seed, chunk=chunk,
                  params=params, records=records, t=st.get("t"), state=st)
+
+
+# ----------------------------------------------------------------------------------------------
+# a study's files
+# ----------------------------------------------------------------------------------------------
+
+
+def auto_envelope_dt(t_final: float, dt: float, max_points: int = 500) -> float:
+    """The finest multiple k dt of the step with steps % k == 0 and at most ``max_points``
+    intervals over ``t_final``: a record grid for envelopes that stays small for long runs."""
+    steps = int(round(t_final / dt))
+    k = max(1, math.ceil(steps / max_points))
+    while steps % k:
+        k += 1
+    return k * dt
+
+
+def _save_npz(path: Any, arrays: Mapping[str, np.ndarray]) -> Any:
+    from ._io import atomic_open
+
+    with atomic_open(path) as f:
+        np.savez(f, **arrays)
+    return path
+
+
+def envelopes(study: Study) -> tuple[dict[str, dict[str, Any]], str]:
+    """Percentile bands of z1 per design (:func:`jaxdsc.stats.envelope` over the non-diverged
+    samples) and which samples they rest on: all samples when z1 was recorded for every sample
+    (``record_all``), else the uniformly drawn kept samples (an unbiased subsample); ({}, reason)
+    when neither was kept."""
+    if study.t is None:
+        return {}, "none (nothing recorded)"
+    every = all("z1" in study.records.get(lab, {}) for lab in study.labels)
+    n_random = len(study.kept[study.labels[0]]["random"]) if study.labels else 0
+    if not every and not n_random:
+        return {}, "none (no record kept: raise --envelope-max-values or --keep-random)"
+    out = {}
+    for lab in study.labels:
+        div = np.asarray(study.metrics[lab]["diverged"], bool)
+        if every:
+            z = study.records[lab]["z1"][~div]
+        else:
+            ids = np.array([i for i, _ in study.kept[lab]["random"]], np.int64)
+            z = np.array([r["z1"] for _, r in study.kept[lab]["random"]]).reshape(-1, np.size(study.t))[~div[ids]]
+        out[lab] = stats.envelope(z)
+    return out, ("all samples" if every else f"{n_random} uniformly drawn samples")
+
+
+def write_study(out: Any, study: Study, info: Mapping[str, Any], fmt: str = "png",
+                extra_files: Sequence[str] = ()) -> tuple[list[Any], dict[str, Any]]:
+    """Write a finished :class:`Study` (``return_params=True``) into the folder ``out``, every file
+    atomically: ``metrics_<design>.npz`` (per-sample metrics with ``index``), ``params.npz`` (the
+    sampled value of every uncertainty path), ``kept_<design>.npz`` (records of the kept worst and
+    random samples), ``envelopes.npz`` (z1 bands, :func:`envelopes`), the figures
+    ``envelope.<fmt>``, ``histograms.<fmt>``, ``scatter.<fmt>`` (:mod:`jaxdsc.plotting`), and
+    ``summary.json``: ``info`` (the study's settings, as given) under "study", each design's
+    :func:`summarize`, the paired comparison of a second design against the first, parameter
+    sensitivities (:func:`jaxdsc.stats.sensitivity` of rms_z1_late), the worst samples, and the file
+    list (plus ``extra_files``, files the caller keeps there).  Returns (paths written, summary)."""
+    from pathlib import Path
+
+    from . import plotting
+    from ._io import atomic_write_text, dumps
+
+    out = Path(out)
+    if study.params is None:
+        raise ValueError("write_study needs the sampled parameters: run the study with return_params=True")
+    written: list[Path] = []
+    labels = study.labels
+    index = np.arange(study.n)
+    for lab in labels:
+        written.append(_save_npz(out / f"metrics_{lab}.npz", {"index": index, **study.metrics[lab]}))
+    written.append(_save_npz(out / "params.npz", {"index": index, **study.params}))
+    t = None if study.t is None else np.asarray(study.t)
+    for lab in labels if t is not None else ():
+        kw = study.kept[lab]
+        arrays: dict[str, np.ndarray] = {"t": t}
+        arrays["worst_ids"] = np.array([i for _, i, _ in kw["worst"]], np.int64)
+        arrays["worst_score"] = np.array([s for s, _, _ in kw["worst"]], np.float64)
+        arrays["random_ids"] = np.array([i for i, _ in kw["random"]], np.int64)
+        for f in ("z1", "v"):
+            arrays[f"worst_{f}"] = np.array([r[f] for _, _, r in kw["worst"]]).reshape(-1, t.size)
+            arrays[f"random_{f}"] = np.array([r[f] for _, r in kw["random"]]).reshape(-1, t.size)
+        written.append(_save_npz(out / f"kept_{lab}.npz", arrays))
+
+    env, source = envelopes(study)
+    if env:
+        env_arrays: dict[str, np.ndarray] = {"t": t}
+        for lab, e in env.items():
+            for q in ("p5", "p50", "p95"):
+                env_arrays[f"{lab}_{q}"] = e[q]
+            env_arrays[f"{lab}_n_used"] = np.array(e["n_used"])
+        written.append(_save_npz(out / "envelopes.npz", env_arrays))
+
+    cols = stats.param_columns(study.params)
+    sens = {lab: stats.sensitivity(cols, study.metrics[lab][stats.SENSITIVITY_METRIC],
+                                   ~np.asarray(study.metrics[lab]["diverged"], bool)) for lab in labels}
+    if env:
+        written.append(plotting.plot_envelopes(out / f"envelope.{fmt}", fmt, t, env, source))
+    written.append(plotting.plot_histograms(out / f"histograms.{fmt}", fmt, study.metrics, SUMMARY_METRICS))
+    written.append(plotting.plot_scatter(out / f"scatter.{fmt}", fmt, cols, study.metrics, sens))
+
+    summary = {
+        "study": dict(info),
+        "designs": study.summary,
+        "paired": ({f"{labels[1]}_vs_{labels[0]}": stats.paired(study.metrics[labels[0]], study.metrics[labels[1]],
+                                                                 SUMMARY_METRICS)}
+                   if len(labels) == 2 else {}),
+        "sensitivity": sens,
+        "envelope": {"source": source, "n_used": {lab: env[lab]["n_used"] for lab in env}},
+        "worst": {lab: [{"id": i, "rms_z1_late": s, "diverged": bool(study.metrics[lab]["diverged"][i])}
+                        for s, i, _ in study.kept[lab]["worst"]] for lab in labels},
+        "files": sorted([p.name for p in written] + ["summary.json", *extra_files]),
+    }
+    written.append(atomic_write_text(out / "summary.json", dumps(summary, indent=2) + "\n"))
+    return written, summary
 
 
 def default_uncertainty() -> Uncertainty:

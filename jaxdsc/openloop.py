@@ -34,6 +34,7 @@ import numpy as np
 from . import delay, plants
 from ._pytree import pytree_dataclass
 from .plants import Plant, PlantParams
+from .scenario import delay_violation
 
 Array = jax.Array
 
@@ -161,12 +162,8 @@ def check_delays(plant: Plant, params: PlantParams, dt: float, t_final: float, n
 
     for _ in range(int(n_batch)):
         one = jax.vmap(one)
-    d = np.asarray(one(params.coeffs))
-    if not np.all(np.isfinite(d)):
-        raise ValueError(f"a delay of plant {plant.name!r} is not finite on [0, {t_final}] s")
-    lo, hi = float(d.min()), float(d.max())
-    if lo < 0 or hi > plant.max_delay * (1 + 1e-6):
-        raise ValueError(
-            f"delays of plant {plant.name!r} range over [{lo:.4g}, {hi:.4g}] s on [0, {t_final}] s; "
-            f"allowed range [0, max_delay = {plant.max_delay}] s"
-        )
+    d = np.asarray(one(params.coeffs))  # (*batch, times, channels)
+    d = d.reshape(-1, *d.shape[-2:])
+    bad = delay_violation(plant, d.min(axis=1), d.max(axis=1), f"the RK4 stage times of [0, {t_final}] s")
+    if bad is not None:
+        raise ValueError(bad[1])

@@ -9,7 +9,9 @@ the frozen last state, are not drawn).
 
 * ``fig1(res, ax)`` ... ``fig7(res, ax)`` draw one figure into a given Matplotlib ``Axes``;
 * :func:`plot_figures` writes them as separate files ``fig1_tracking.png`` ... ``fig7_phi.png``;
-* :func:`plot_overview` writes all seven panels (and a statistics panel) into one image.
+* :func:`plot_overview` writes all seven panels (and a statistics panel) into one image;
+* the studies' figures: :func:`plot_compare` (paper vs tuned design, one loop each; the tuner),
+  :func:`plot_envelopes`, :func:`plot_histograms` and :func:`plot_scatter` (Monte Carlo studies).
 
 No pyplot state is touched: figures are :class:`matplotlib.figure.Figure` objects rendered
 directly by the Agg / PDF / SVG canvases, so this works under any backend (and headless), and
@@ -35,8 +37,8 @@ from ._io import atomic_open
 from .sim import Result
 
 __all__ = [
-    "FIGURES", "FigureSpec", "fig1", "fig2", "fig3", "fig4", "fig5", "fig6", "fig7", "plot_figures",
-    "plot_overview",
+    "FIGURES", "FigureSpec", "fig1", "fig2", "fig3", "fig4", "fig5", "fig6", "fig7", "plot_compare",
+    "plot_envelopes", "plot_figures", "plot_histograms", "plot_overview", "plot_scatter",
 ]
 
 PAPER_T_FINAL = 50.0
@@ -303,3 +305,137 @@ def plot_overview(res: Result, path: str | os.PathLike[str], stats: dict[str, An
         fig.suptitle(title, fontsize=12)
     path.parent.mkdir(parents=True, exist_ok=True)
     return _save(fig, path, fmt, dpi)
+
+
+# ----------------------------------------------------------------------------------------------
+# figures of studies: paper vs tuned (the tuner), envelopes / histograms / scatter (Monte Carlo)
+# ----------------------------------------------------------------------------------------------
+
+_DESIGN_STYLES = {"paper": {"color": "C0", "lw": 0.7}, "tuned": {"color": "C3", "lw": 0.7},
+                  "baseline": {"color": "C2", "lw": 0.6, "ls": "--"}}
+
+
+def plot_compare(runs: dict[str, Result], field: str, path: str | os.PathLike[str], title: str, ylabel: str,
+                 v_limit: float | None = None) -> Path:
+    """Two panels over time for one loop per design (``runs``: {label: Result}): the recorded
+    ``field`` and its magnitude on a log axis (at most six decades), a dotted line where a loop
+    diverged and, with ``v_limit``, the bound ±M.  Written atomically as PNG."""
+    fig = Figure(figsize=(9.0, 6.0), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    mags = []
+    for label, res in runs.items():
+        t = np.asarray(res.t, float)
+        y = np.where(np.asarray(res.valid, bool), np.asarray(getattr(res, field), float), np.nan)
+        st = _DESIGN_STYLES.get(label, {"lw": 0.7})
+        ax1.plot(t, y, label=label, **st)
+        mag = np.abs(y)
+        mag[~(mag > 0)] = np.nan  # exact zeros (e.g. z1(0) = 0) have no place on a log axis
+        mags.append(mag)
+        ax2.semilogy(t, mag, label=label, **st)
+        if bool(np.asarray(res.diverged)) and math.isfinite(float(np.asarray(res.t_diverged))):
+            for ax in (ax1, ax2):
+                ax.axvline(float(np.asarray(res.t_diverged)), color=st.get("color", "k"), ls=":", lw=1.0)
+    if v_limit is not None:
+        for s in (-1, 1):
+            ax1.axhline(s * v_limit, color="0.4", ls="--", lw=0.6)
+        ax2.axhline(v_limit, color="0.4", ls="--", lw=0.6, label=f"M = {v_limit:g}")
+    finite = np.concatenate([m[np.isfinite(m)] for m in mags]) if mags else np.zeros(0)
+    if finite.size:  # at most six decades below the largest value
+        ax2.set_ylim(max(float(finite.min()), float(finite.max()) * 1e-6) * 0.8, float(finite.max()) * 1.5)
+    ax1.set_ylabel(ylabel)
+    ax2.set_ylabel(f"|{ylabel}|")
+    ax2.set_xlabel("Time (s)")
+    for ax in (ax1, ax2):
+        ax.grid(True, lw=0.3, alpha=0.5)
+        ax.legend(loc="upper right", fontsize=8)
+    ax1.set_title(title, fontsize=10)
+    return _save(fig, Path(path), "png", 120)
+
+
+def plot_envelopes(path: str | os.PathLike[str], fmt: str, t: np.ndarray, env: dict[str, dict[str, Any]],
+                   source: str) -> Path:
+    """One panel per design: the 5–95 % band and the median of z1 over time
+    (``env``: {label: :func:`jaxdsc.stats.envelope` dict}; ``source`` says which samples)."""
+    labels = list(env)
+    fig = Figure(figsize=(8.0, 2.6 * len(labels) + 0.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(len(labels), 1, sharex=True, sharey=True, squeeze=False).ravel())
+    for i, (ax, lab) in enumerate(zip(axes, labels, strict=True)):
+        e = env[lab]
+        if e["n_used"] == 0:
+            ax.text(0.5, 0.5, "no non-diverged sample with a record", transform=ax.transAxes, ha="center")
+        else:
+            ax.fill_between(t, e["p5"], e["p95"], color=f"C{i}", alpha=0.3, lw=0, label="5-95 %")
+            ax.plot(t, e["p50"], color=f"C{i}", lw=1.0, label="median")
+        ax.axhline(0.0, color="k", lw=0.5)
+        ax.set_ylabel(r"$z_1$")
+        ax.set_title(f"{lab}: tracking error envelope ({e['n_used']} samples, {source})", fontsize=9)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("t (s)")
+    return _save(fig, Path(path), fmt, 120)
+
+
+def plot_histograms(path: str | os.PathLike[str], fmt: str, metrics_by_design: dict[str, dict[str, np.ndarray]],
+                    names: Sequence[str]) -> Path:
+    """Histograms of the per-sample ``names`` metrics over the non-diverged samples of each
+    design, and a panel with each design's divergence count and 95 % Wilson interval."""
+    from .stats import wilson
+
+    fig = Figure(figsize=(12.0, 6.5), layout="constrained")
+    axes = fig.subplots(2, 3).ravel()
+    for ax, m in zip(axes, names, strict=False):
+        vals = {lab: np.asarray(d[m], np.float64)[~np.asarray(d["diverged"], bool)]
+                for lab, d in metrics_by_design.items()}
+        allv = np.concatenate([v for v in vals.values() if v.size] or [np.zeros(0)])
+        if allv.size == 0:
+            ax.text(0.5, 0.5, "all samples diverged", transform=ax.transAxes, ha="center")
+        else:
+            lo, hi = float(allv.min()), float(allv.max())
+            bins = np.linspace(lo, hi if hi > lo else lo + 1e-12, 31)
+            for i, (lab, v) in enumerate(vals.items()):
+                if v.size:
+                    ax.hist(v, bins=bins, histtype="step", color=f"C{i}", lw=1.2, label=f"{lab} ({v.size})")
+            ax.legend(fontsize=8)
+        ax.set_title(m, fontsize=10)
+        ax.set_ylabel("samples")
+    ax = axes[-1]
+    ax.axis("off")
+    lines = ["divergence (95 % Wilson CI)"]
+    for lab, d in metrics_by_design.items():
+        k, n = int(np.sum(d["diverged"])), int(np.size(d["diverged"]))
+        lo, hi = wilson(k, n)
+        lines.append(f"{lab}: {k}/{n}  [{lo:.3f}, {hi:.3f}]")
+    ax.text(0.02, 0.95, "\n".join(lines), transform=ax.transAxes, va="top", family="monospace", fontsize=9)
+    return _save(fig, Path(path), fmt, 120)
+
+
+def plot_scatter(path: str | os.PathLike[str], fmt: str, cols: dict[str, np.ndarray],
+                 metrics_by_design: dict[str, dict[str, np.ndarray]], sens: dict[str, dict[str, Any]]) -> Path:
+    """Per design, rms_z1_late of each sample against its most influential parameter
+    (``sens``: {label: :func:`jaxdsc.stats.sensitivity` dict}); diverged samples drawn at the top."""
+    labels = list(metrics_by_design)
+    fig = Figure(figsize=(5.0 * len(labels), 4.0), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(labels), squeeze=False).ravel())
+    for i, (ax, lab) in enumerate(zip(axes, labels, strict=True)):
+        most = sens[lab]["most_influential"]
+        if most is None:
+            ax.text(0.5, 0.5, "no parameter/metric variation", transform=ax.transAxes, ha="center")
+            ax.set_title(lab)
+            continue
+        x = cols[most["param"]]
+        d = metrics_by_design[lab]
+        div = np.asarray(d["diverged"], bool)
+        y = np.asarray(d[sens[lab]["metric"]], np.float64)
+        ax.scatter(x[~div], y[~div], s=8, color=f"C{i}", alpha=0.7, label="non-diverged")
+        if div.any():
+            top = float(y[~div].max()) if (~div).any() else 1.0
+            ax.scatter(x[div], np.full(int(div.sum()), top), marker="x", color="k", s=12,
+                       label="diverged (drawn at top)")
+        ax.set_xlabel(most["param"])
+        ax.set_ylabel(sens[lab]["metric"])
+
+        def f(v: float | None) -> str:
+            return "n/a" if v is None else f"{v:+.2f}"
+
+        ax.set_title(f"{lab}: Spearman {f(most['spearman'])}, Pearson {f(most['pearson'])}", fontsize=9)
+        ax.legend(fontsize=8)
+    return _save(fig, Path(path), fmt, 120)

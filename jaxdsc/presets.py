@@ -23,6 +23,9 @@ from .scenario import ControllerInit, Scenario, SimConfig
 PAPER_P = ((0.1046, -0.0692), (-0.0692, 0.0704))
 PAPER_K = (8.2356, 8.4658)
 PAPER_LMI = {"Q": ((0.02, 0.0), (0.0, 0.02)), "eps": 75.0, "L": (0.02, 0.02)}
+# the data of the matrix inequality (17) per preset (Q and the Lipschitz constants L; ε is a gain):
+# a design's K and P are checked against it (jaxdsc.runs.observer_warnings)
+LMI_DATA = {"yue2017": PAPER_LMI, "yue2017-literal": PAPER_LMI}
 
 Array = jax.Array
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import delay, plants
-from ._checks import check_finite, check_shape, np_value
+from ._checks import check_shape, np_value
 from ._pytree import pytree_dataclass, static_field
 from .controller import Gains
 from .controllers import DSC
@@ -220,40 +220,106 @@ def validate(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
                 f"θ̂ length must equal the rule count Q = {q}"
             )
         check_shape(f"init.{name}", getattr(ini, name), shape, batch)
-        check_finite(f"init.{name}", getattr(ini, name))
     sc.controller.validate(sc, batch)  # the gains (and anything else the controller needs)
     check_shape("x0", sc.x0, (n,), batch)
-    check_finite("x0", sc.x0)
     check_shape("history", sc.history, (n,), batch)
-    check_finite("history", sc.history)
     hp = sc.params.hysteresis
     for name in ("alpha", "c", "B1"):
         check_shape(f"params.hysteresis.{name}", getattr(hp, name), (), batch)
-        check_finite(f"params.hysteresis.{name}", getattr(hp, name))
-    if not np.all(np_value(hp.alpha) > 0):
-        raise ValueError("params.hysteresis.alpha must be > 0")
-    if not np.all(np_value(hp.c) > 0):
-        raise ValueError("params.hysteresis.c must be > 0")
-    if not np.all(np_value(hp.c) > np_value(hp.B1)):
-        raise ValueError("params.hysteresis: c must be > B1 (eq. (12))")
-    for k, v in sc.params.coeffs.items():
-        check_finite(f"params.coeffs[{k!r}]", v)
     ref = sc.reference
     m = np.shape(ref.amplitude)[len(batch):]
     for name in ("amplitude", "frequency", "phase"):
         check_shape(f"reference.{name}", getattr(ref, name), m, batch)
-        check_finite(f"reference.{name}", getattr(ref, name))
     check_shape("reference.offset", ref.offset, (), batch)
-    check_finite("reference.offset", ref.offset)
     if sc.noise is not None:
         check_shape("noise.std", sc.noise.std, (), batch)
-        check_finite("noise.std", sc.noise.std)
-        if not np.all(np_value(sc.noise.std) >= 0):
-            raise ValueError("noise.std must be >= 0; allowed range [0, inf)")
         check_shape("noise.key", sc.noise.key, (2,), batch)
         if np_value(sc.noise.key).dtype != np.uint32:
             raise ValueError("noise.key must be a uint32 PRNG key (jax.random.PRNGKey(seed))")
-    check_delays(sc, batch)
+    bad = violations(sc, batch)
+    if bad is not None:
+        raise ValueError(bad[1] + (f" (sample {bad[0]} of the batch)" if batch else ""))
+
+
+def _finite_leaves(sc: Scenario) -> list[tuple[str, Any]]:
+    """(name, leaf) of every traced value a scenario's rows must hold finite (the gains are the
+    controller's to check)."""
+    hp, ref = sc.params.hysteresis, sc.reference
+    out = [(f"init.{f.name}", getattr(sc.init, f.name)) for f in dataclasses.fields(sc.init)
+           if getattr(sc.init, f.name) is not None]
+    out += [("x0", sc.x0), ("history", sc.history)]
+    out += [(f"params.hysteresis.{k}", getattr(hp, k)) for k in ("alpha", "c", "B1")]
+    out += [(f"params.coeffs[{k!r}]", v) for k, v in sc.params.coeffs.items()]
+    out += [(f"reference.{k}", getattr(ref, k)) for k in ("amplitude", "frequency", "phase", "offset")]
+    if sc.noise is not None:
+        out.append(("noise.std", sc.noise.std))
+    return out
+
+
+def violations(sc: Scenario, batch: tuple[int, ...] = ()) -> tuple[int, str] | None:
+    """The first row of a scenario (or of a stacked batch with leading shape ``batch``; rows
+    counted in C order) whose values break a range constraint, and why; None when every row is
+    valid.  The one place these rules live: :func:`validate`, the Monte Carlo runner, the open-loop
+    delay check and the uncertainty-spec check raise from it.  Vectorised (NumPy, plus one
+    cached jitted delay scan per plant / horizon / batch rank).
+
+    The rules: finite initial state, history, plant parameters, reference and noise level;
+    hysteresis α > 0, c > 0 and c > B1 (eq. (12)); ĉ(0) > 0, and ĉ(0) ≥ c_min when the projection is
+    on and the design has a c_min; noise std ≥ 0; every delay in [0, plant.max_delay] on the step
+    grid of the horizon.  Shapes are :func:`validate`'s business (this assumes them).
+    """
+    b = int(np.prod(batch, dtype=np.int64))
+
+    def rows(x: Any) -> np.ndarray:
+        return np_value(x).reshape(b, -1)
+
+    def first(ok: np.ndarray) -> int:
+        return int(np.flatnonzero(~ok)[0])
+
+    for name, leaf in _finite_leaves(sc):
+        fin = np.all(np.isfinite(rows(leaf)), axis=1)
+        if not fin.all():
+            return first(fin), f"{name} must be finite (contains NaN or inf)"
+    hp = sc.params.hysteresis
+    alpha, c, b1 = (rows(x)[:, 0] for x in (hp.alpha, hp.c, hp.B1))
+    for what, ok in (("params.hysteresis.alpha must be > 0", alpha > 0), ("params.hysteresis.c must be > 0", c > 0),
+                     ("params.hysteresis: c must be > B1 (eq. (12))", c > b1)):
+        if not ok.all():
+            j = first(ok)
+            return j, f"{what} (alpha = {alpha[j]:.6g}, c = {c[j]:.6g}, B1 = {b1[j]:.6g})"
+    c0 = rows(sc.init.c0)[:, 0]
+    if not (c0 > 0).all():
+        return first(c0 > 0), "init.c0 (ĉ(0)) must be > 0"
+    c_min = getattr(sc.gains, "c_min", None)
+    if sc.config.projection and c_min is not None:  # the adaptive designs' ĉ projection (S-8)
+        cm = np.broadcast_to(np_value(c_min), np.shape(sc.init.c0)).reshape(b)
+        if not (c0 >= cm).all():
+            return first(c0 >= cm), "init.c0 (ĉ(0)) must be >= gains.c_min when the projection is on"
+    if sc.noise is not None:
+        std = rows(sc.noise.std)[:, 0]
+        if not (std >= 0).all():
+            return first(std >= 0), "noise.std must be >= 0; allowed range [0, inf)"
+    plant, cfg = sc.plant, sc.config
+    if plant.n_disc + plant.n_dist == 0:
+        return None
+    lo, hi = (np_value(x) for x in delay_range(sc.params.coeffs, plant, cfg.steps, float(cfg.dt), len(batch)))
+    return delay_violation(plant, lo.reshape(b, -1), hi.reshape(b, -1), "[0, t_final]")
+
+
+def delay_violation(plant: Plant, lo: np.ndarray, hi: np.ndarray, where: str) -> tuple[int, str] | None:
+    """The first row of per-row delay ranges ``lo``, ``hi`` (rows, channels), discrete channels
+    first, that leaves [0, plant.max_delay] on the time grid ``where``, and why."""
+    names = [f"discrete delay {j}" for j in range(plant.n_disc)] + [f"distributed delay {k}" for k in range(plant.n_dist)]
+    for j, name in enumerate(names):
+        for ok, what in ((np.isfinite(lo[:, j]) & np.isfinite(hi[:, j]), f"is not finite on {where}"),
+                         (lo[:, j] >= 0, f"goes negative on {where}"),
+                         (hi[:, j] <= plant.max_delay * (1 + 1e-6),
+                          f"is longer than the history buffer (plant.max_delay = {plant.max_delay} s)")):
+            if not ok.all():
+                r = int(np.flatnonzero(~ok)[0])
+                return r, (f"{name} of plant {plant.name!r} {what} (range [{lo[r, j]:.4g}, {hi[r, j]:.4g}] s); "
+                           f"allowed range [0, {plant.max_delay}] s")
+    return None
 
 
 @functools.partial(jax.jit, static_argnames=("plant", "steps", "dt", "n_batch"))
@@ -279,32 +345,6 @@ def delay_range(coeffs: Any, plant: Plant, steps: int, dt: float, n_batch: int =
     for _ in range(n_batch):
         one = jax.vmap(one)
     return one(coeffs)
-
-
-def check_delays(sc: Scenario, batch: tuple[int, ...] = ()) -> None:
-    """Every delay must lie in [0, plant.max_delay] on the whole step grid of the horizon."""
-    plant = sc.plant
-    if plant.n_disc + plant.n_dist == 0:
-        return
-    lo, hi = (np_value(x) for x in delay_range(sc.params.coeffs, plant, sc.config.steps, float(sc.config.dt), len(batch)))
-    names = [f"discrete delay {j}" for j in range(plant.n_disc)] + [
-        f"distributed delay {k}" for k in range(plant.n_dist)
-    ]
-    lo = lo.reshape((-1, len(names))).min(0)
-    hi = hi.reshape((-1, len(names))).max(0)
-    for j, name in enumerate(names):
-        if not (np.isfinite(lo[j]) and np.isfinite(hi[j])):
-            raise ValueError(f"{name} of plant {plant.name!r} is not finite on the time grid")
-        if lo[j] < 0:
-            raise ValueError(
-                f"{name} of plant {plant.name!r} goes negative (min {lo[j]:.4g} s) on [0, t_final]; "
-                f"allowed range [0, max_delay = {plant.max_delay}] s"
-            )
-        if hi[j] > plant.max_delay * (1 + 1e-6):
-            raise ValueError(
-                f"{name} of plant {plant.name!r} reaches {hi[j]:.4g} s, longer than the history buffer "
-                f"(plant.max_delay = {plant.max_delay} s); allowed range [0, {plant.max_delay}] s"
-            )
 
 
 def history_length(sc: Scenario) -> int:

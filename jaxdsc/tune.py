@@ -69,6 +69,9 @@ class CostWeights:
     diverged_cost: Array = 1e3
 
 
+COST_TERMS = ("track", "late", "effort", "chatter", "sat", "peak")  # the keys of cost_terms
+
+
 def cost_terms(res: sim.Result, w: CostWeights, t_final: float, transient: float) -> dict[str, Array]:
     """The weighted terms of J from a Result's integrals (see :class:`CostWeights`)."""
     it = res.integrals
@@ -98,7 +101,7 @@ def tracking_cost(
     if gains is not None:
         sc = sc.replace(gains=gains)
     res = sim.simulate(sc, record=(), v_limit=w.v_limit, checkpoint=checkpoint, v_soft=w.v_soft)
-    return _cost(res, w, sc.config)
+    return loop_cost(res, w, sc.config)
 
 
 def batch_tracking_cost(
@@ -119,11 +122,13 @@ def batch_tracking_cost(
         batch = batch.replace(gains=gains)
     res = sim.simulate_batch(batch, record=(), v_limit=w.v_limit, checkpoint=checkpoint, levels=levels,
                                v_soft=w.v_soft, chunk=chunk)
-    return _cost(res, w, batch.config)
+    return loop_cost(res, w, batch.config)
 
 
-def _cost(res: sim.Result, w: CostWeights, cfg: SimConfig) -> tuple[Array, dict[str, Array]]:
-    """J and its aux from a Result's integrals (elementwise: one loop or a batch)."""
+def loop_cost(res: sim.Result, w: CostWeights, cfg: SimConfig) -> tuple[Array, dict[str, Array]]:
+    """J and its aux from a Result's integrals (elementwise: one loop or a batch).  A loop that
+    diverged or whose J is not finite costs ``w.diverged_cost``; aux holds the terms
+    (``COST_TERMS``), 'diverged', 'rms_z1' (exact, from the integral) and 'max_v'."""
     terms = cost_terms(res, w, cfg.t_final, cfg.transient_time)
     j = sum(terms.values())
     bad = res.diverged | ~jnp.isfinite(j)
@@ -416,8 +421,8 @@ def batch_value_and_grad(
         g, dg = jax.vmap(lambda e: jax.jvp(gains_of, (fb,), (jnp.broadcast_to(e, fb.shape),)),
                          out_axes=(None, 0))(eye)
         res, dint = sim.simulate_batch_jvp(batch.replace(gains=g), dg, w.v_limit, w.v_soft)
-        j, aux = _cost(res, w, batch.config)
-        dj = jax.vmap(lambda d: jax.jvp(lambda it: _cost(res.replace(integrals=it), w, batch.config)[0],
+        j, aux = loop_cost(res, w, batch.config)
+        dj = jax.vmap(lambda d: jax.jvp(lambda it: loop_cost(res.replace(integrals=it), w, batch.config)[0],
                                         (res.integrals,), (d,))[1])(dint)  # (P, B)
         grad = jax.vmap(unravel)(dj.T)
         return j, aux, grad

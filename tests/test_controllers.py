@@ -48,6 +48,7 @@ def test_every_controller_tracks_the_paper_example(c):
     assert float(np.abs(r.z1[-500:]).max()) < 0.05
 
 
+@pytest.mark.slow  # 45 s; backstepping at n = 3 and 4 is also checked through alpha-dot below
 def test_third_order_backstepping_tracks():
     r = jaxdsc.rollout(presets.third_order(controller="backstepping", t_final=5.0), record=("z1",))
     d = jaxdsc.rollout(presets.third_order(t_final=5.0), record=("z1",))
@@ -67,7 +68,7 @@ def _known_state(n: int, q: int, key: int = 0) -> backstepping._Known:
     return backstepping._Known(cs=cs, y=jnp.asarray(0.17, f), t=jnp.asarray(1.3, f))
 
 
-@pytest.mark.parametrize("n", [2, 3, 4])
+@pytest.mark.parametrize("n", [2, 3, pytest.param(4, marks=pytest.mark.slow)])
 def test_backstepping_alpha_dot_equals_central_differences_along_the_known_field(n):
     """α̇_i by (nested) jvp equals a central difference of α_i along the controller's vector field,
     X(t ± h) = X ± h F(X), in float64; for n >= 3 the α_i differentiated contain α̇_{i-1} (AD of AD)."""
@@ -158,7 +159,10 @@ def test_pid_in_the_loop_records_and_limits():
     assert m["c_hat_min"] is None and m["rms_z1"] < 0.01
 
 
-@pytest.mark.parametrize("c", ["dsc", "backstepping", "pid"])
+# the protocol's batch paths are one code for every controller: the default suite checks them on PID (and
+# DSC in tests/test_sim.py); DSC and backstepping (~50 s of compilation) run with -m slow
+@pytest.mark.parametrize("c", [pytest.param("dsc", marks=pytest.mark.slow), pytest.param("backstepping", marks=pytest.mark.slow),
+                               "pid"])
 def test_vmap_equals_loop_and_batch_last(c):
     sc = presets.yue2017(controller=c, t_final=0.2, dt=5e-4)
     scs = [sc.replace(x0=jnp.asarray([0.01 * i, 0.0])) for i in range(3)]

@@ -23,6 +23,7 @@ import pytest
 
 import jaxdsc
 from jaxdsc import montecarlo as mc
+from jaxdsc import stats
 
 ROOT = Path(__file__).resolve().parents[1]
 T_FINAL, DT = 0.2, 1e-3
@@ -401,11 +402,11 @@ def test_cli_end_to_end_and_resume(tmp_path, base):
 def test_cli_spearman_and_bad_inputs(tmp_path, sc):
     cli = _cli()
     x = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
-    assert cli.spearman(x, x**3) == pytest.approx(1.0)
-    assert cli.spearman(x, -x) == pytest.approx(-1.0)
-    np.testing.assert_allclose(cli._rankdata(np.array([3.0, 1.0, 3.0, 2.0])), [2.5, 0.0, 2.5, 1.0])
-    assert cli.auto_envelope_dt(50.0, 2.5e-4) == pytest.approx(0.1)
-    assert cli.auto_envelope_dt(0.2, 1e-3) == pytest.approx(1e-3)
+    assert stats.spearman(x, x**3) == pytest.approx(1.0)
+    assert stats.spearman(x, -x) == pytest.approx(-1.0)
+    np.testing.assert_allclose(stats.rankdata(np.array([3.0, 1.0, 3.0, 2.0])), [2.5, 0.0, 2.5, 1.0])
+    assert mc.auto_envelope_dt(50.0, 2.5e-4) == pytest.approx(0.1)
+    assert mc.auto_envelope_dt(0.2, 1e-3) == pytest.approx(1e-3)
     toml = tmp_path / "bad.toml"
     toml.write_text('["params.hysteresis.B1"]\nkind = "uniform"\nlow = 3.0\nhigh = 3.5\nmode = "absolute"\n')
     args = ["--n", "4", "--t-final", str(T_FINAL), "--dt", str(DT), "-q", "--out", str(tmp_path / "o")]
@@ -430,5 +431,92 @@ def test_cli_controller_option(tmp_path):
     assert cli.main(args + ["--gains", str(g), "--out", str(tmp_path / "pid")]) == 0
     doc = json.loads((tmp_path / "pid" / "summary.json").read_text())
     assert doc["study"]["controller"] == "pid" and set(doc["designs"]) == {"paper", "tuned"}
+    assert doc["study"]["gains_filled_from_preset"] == ["ki", "kd", "tf", "kaw", "v_max"]  # said and recorded
     g.write_text(json.dumps({"tuned": {"lam": [250.0, 280.0]}}))  # written by the tuner for DSC (no 'controller')
     assert cli.main(args + ["--gains", str(g), "--out", str(tmp_path / "bad")]) == 2
+
+
+# ----------------------------------------------------------------------------------------------
+# the command as a user meets it: one writer per --out, Ctrl-C, clear messages
+# ----------------------------------------------------------------------------------------------
+
+TINY_STUDY = ["--n", "4", "--chunk", "4", "--t-final", str(T_FINAL), "--dt", str(DT), "--envelope-dt", "0.01",
+              "--keep-worst", "1", "--keep-random", "2", "-q"]
+
+
+def test_cli_refuses_a_second_writer(tmp_path, capsys):
+    """While another process writes --out, a second study is refused by name (before it touches a file);
+    the lock dies with its holder, even by kill -9."""
+    cli = _cli()
+    out = tmp_path / "o"
+    code = "import sys, time\nfrom jaxdsc._io import lock_dir\nwith lock_dir(sys.argv[1]):\n" \
+           "    print('locked', flush=True)\n    time.sleep(300)\n"
+    holder = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        assert cli.main([*TINY_STUDY, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "in use by another run" in err and f"pid {holder.pid}" in err
+        assert sorted(p.name for p in out.iterdir()) == [".lock"]
+    finally:
+        holder.kill()
+        holder.wait()
+    assert cli.main([*TINY_STUDY, "--out", str(out)]) == 0
+    assert (out / "summary.json").exists()
+
+
+def test_cli_sigint_exits_130_with_the_resume_hint(tmp_path):
+    """Ctrl-C (a real SIGINT) during a study: exit status 130, the resume hint, no traceback, and a
+    checkpoint that --resume continues."""
+    import signal
+    import time
+
+    out = tmp_path / "o"
+    cmd = [sys.executable, str(ROOT / "tuning" / "monte_carlo.py"), "--n", "3000", "--chunk", "1", "--t-final",
+           str(T_FINAL), "--dt", str(DT), "--envelope-dt", "0.01", "--keep-worst", "0", "--keep-random", "0",
+           "--cpu-devices", "1", "-q", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "checkpoint.npz").exists():
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "no checkpoint within 300 s"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "--resume" in err and "Traceback" not in err
+    with np.load(out / "checkpoint.npz") as z:
+        assert 0 < int(z["next_chunk"]) < 3000
+
+
+def test_cli_refused_resume_names_the_setting(tmp_path, capsys):
+    cli = _cli()
+    common = ["--n", "12", "--chunk", "8", "--t-final", str(T_FINAL), "--dt", str(DT), "--envelope-dt", "0.01",
+              "--keep-worst", "2", "--keep-random", "4", "-q", "--out", str(tmp_path / "o")]
+    assert cli.main([*common, "--seed", "3", "--stop-after-chunks", "1"]) == 3
+    capsys.readouterr()
+    assert cli.main([*common, "--seed", "4", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "seed: checkpoint 3, now 4" in err and "--force" in err
+
+
+def test_cli_gains_file_messages(tmp_path, capsys):
+    """The one gains-file reader: an empty design and a non-finite gain are refused by name; a design
+    lacking fields and an observer gain that makes the observer unstable are warned about."""
+    cli = _cli()
+    args = [*TINY_STUDY, "--out", str(tmp_path / "o")]
+    g = tmp_path / "g.json"
+    for tuned, says in (({}, "holds no gain field"), ({"K": [float("nan"), 1.0]}, "'K' holds a non-finite value"),
+                        ({"lam": [1.0, 2.0, 3.0]}, "gains.lam has shape (3,), expected (2,)")):
+        g.write_text(json.dumps({"tuned": tuned}))
+        assert cli.main(args + ["--gains", str(g)]) == 2
+        assert says in capsys.readouterr().err
+    g.write_text(json.dumps({"tuned": {"K": [-3.0, -2.0]}}))
+    bad = tmp_path / "bad.toml"  # fails after the gains were read: the warnings without a study
+    bad.write_text('["params.hysteresis.B1"]\nkind = "uniform"\nlow = 3.0\nhigh = 3.5\nmode = "absolute"\n')
+    assert cli.main(args + ["--gains", str(g), "--uncertainty", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "warning" in err and "unstable" in err and "lacks lam, tau" in err

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jaxdsc import runs
+
 ROOT = Path(__file__).resolve().parents[1]
 # forward mode on two gains compiles in about half the time of the default reverse mode on seven
 # (forward == reverse is tests/test_tune.py's business; here only the command line is tested)
@@ -125,17 +127,17 @@ def test_resume_after_growing_iters_matches_uninterrupted(full_run: Path, tmp_pa
 
 def test_resume_after_keyboard_interrupt_matches_uninterrupted(full_run: Path, tmp_path: Path,
                                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    real = cli.write_log
+    real = runs.write_log
 
     def interrupt_after_two(path, rows):  # Ctrl-C right after iteration 2 was checkpointed
         real(path, rows)
         if len(rows) == 2:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "write_log", interrupt_after_two)
+    monkeypatch.setattr(runs, "write_log", interrupt_after_two)
     assert cli.main([*TINY, "--iters", "3", "--out", str(tmp_path)]) == 130
     assert not (tmp_path / "gains.json").exists()
-    monkeypatch.setattr(cli, "write_log", real)
+    monkeypatch.setattr(runs, "write_log", real)
     assert cli.main([*TINY, "--iters", "3", "--resume", "--out", str(tmp_path)]) == 0
     assert _json(tmp_path / "gains.json")["tuned"] == _json(full_run / "gains.json")["tuned"]
     assert [r["iter"] for r in _log(tmp_path / "log.jsonl")] == [0, 1, 2]
@@ -239,7 +241,7 @@ def test_cmaes_with_rules_budget_and_resume_refusal(tmp_path: Path) -> None:
                                                "--out", str(out), "--resume"]))
 
 
-@pytest.mark.parametrize("controller", ["backstepping", "pid"])
+@pytest.mark.parametrize("controller", [pytest.param("backstepping", marks=pytest.mark.slow), "pid"])  # 90 s vs 27 s
 def test_controller_option_tunes_that_controller(tmp_path: Path, controller: str,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     """--controller selects the controller; --tune defaults to its own names (tune.default_names), the run
@@ -259,3 +261,28 @@ def test_controller_option_tunes_that_controller(tmp_path: Path, controller: str
     assert "has no tunable ['tau']" in capsys.readouterr().err
     assert cli.main([*args[:-2], "--iters", "3", "--resume", "--out", str(out)]) == 2
     assert "controller" in capsys.readouterr().err
+
+
+def test_a_second_writer_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """One writer per --out: while the folder's lock is held, a run is refused before it writes."""
+    from jaxdsc._io import lock_dir
+
+    out = tmp_path / "busy"
+    with lock_dir(out):
+        assert cli.main([*TINY, "--iters", "2", "--out", str(out)]) == 2
+    assert "in use by another run" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == [".lock"]
+
+
+def test_init_messages_name_the_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--init reads its file with the one gains-file reader: a wrong shape, a non-finite value and an
+    empty design are refused, naming the field, before anything is simulated."""
+    g = tmp_path / "gains.json"
+    for tuned, says in (({"lam": [1.0, 2.0, 3.0]}, "gains.lam has shape (3,), expected (2,)"),
+                        ({"lam": [float("nan"), 2.0]}, "'lam' holds a non-finite value"),
+                        ({}, "holds no gain field")):
+        g.write_text(json.dumps({"tuned": tuned}))
+        assert cli.main([*TINY, "--init", str(g), "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err
+        assert says in err and "--init" in err, err
+    assert not (tmp_path / "x" / "checkpoint.pkl").exists()

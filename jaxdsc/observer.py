@@ -80,8 +80,9 @@ def design(
     margin: float = 1e-6,
     k_max: float | None = None,
     solver: str | None = None,
+    K: Sequence[float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, LMIReport]:
-    """Solve the LMI (18) for P and K (cvxpy; runs outside jit).
+    """Solve the LMI (18) for P and K (cvxpy; runs outside jit); given ``K``, for P alone.
 
     With W = P K the condition (17) is, by a Schur complement on P P^T,
         [[Abar^T P + P Abar - D^T W^T - W D + rho I + Q, P], [P, -I]] < 0,  P > 0.
@@ -94,6 +95,9 @@ def design(
     ``k_max`` the minimum-trace solution drives P towards singularity and K to ~1e6 (the LMI is
     feasible for arbitrarily large gains), which makes the closed loop very stiff.  Bounding W
     alone does not bound K for the same reason.
+
+    Given ``K`` (e.g. a tuned observer gain), W = P K is fixed by P and the problem is an LMI in P
+    alone: whether some P makes (17) hold for that K, and the one of least trace.
 
     ``solver`` defaults to CLARABEL when installed (an interior-point solver: the returned
     point then satisfies ``margin``; SCS, cvxpy's fallback, may miss it by ~1e-6).  Returns
@@ -111,7 +115,9 @@ def design(
     D[0, 0] = 1.0
     Ab = abar(n)
     P = cp.Variable((n, n), symmetric=True)
-    W = cp.Variable((n, 1))
+    if K is not None and k_max is not None:
+        raise ValueError("observer.design: give K or k_max, not both")
+    W = cp.Variable((n, 1)) if K is None else P @ np.asarray(K, dtype=float).reshape(n, 1)
     top = Ab.T @ P + P @ Ab - D.T @ W.T - W @ D + rho * np.eye(n) + Q
     block = cp.bmat([[top, P], [P, -np.eye(n)]])
     block = 0.5 * (block + block.T)
@@ -132,5 +138,5 @@ def design(
     if prob.status not in ("optimal", "optimal_inaccurate") or P.value is None:
         raise ValueError(f"observer.design: LMI (18) infeasible or unsolved (status {prob.status})")
     Pv = 0.5 * (P.value + P.value.T)
-    Kv = np.linalg.solve(Pv, W.value).reshape(-1)
+    Kv = np.linalg.solve(Pv, W.value).reshape(-1) if K is None else np.asarray(K, dtype=float).reshape(-1)
     return Pv, Kv, lmi_check(Pv, Kv, Q, eps, L)

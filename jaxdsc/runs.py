@@ -174,12 +174,23 @@ def observer_warnings(gains: Any, lmi: Mapping[str, Any] | None = None) -> list[
                 "the observer (15) diverges from the plant"]
     if lmi is None or getattr(gains, "P", None) is None:
         return []
-    rep = observer.lmi_check(np.asarray(gains.P, np.float64), K, np.asarray(lmi["Q"], np.float64),
-                             float(np.asarray(gains.eps)), lmi["L"])
+    Q, eps, P = np.asarray(lmi["Q"], np.float64), float(np.asarray(gains.eps)), np.asarray(gains.P, np.float64)
+    rep = observer.lmi_check(P, K, Q, eps, lmi["L"])
     if rep.ok:
         return []
-    return [f"K and P fail the matrix inequality (17) (largest eigenvalue {rep.max_eig:+.4g}, must be < 0; "
-            f"smallest eigenvalue of P {rep.min_eig_P:.4g}): the paper's stability argument does not cover this design"]
+    msg = (f"K and P fail the matrix inequality (17) (largest eigenvalue {rep.max_eig:+.4g}, must be < 0; smallest "
+           f"eigenvalue of P {rep.min_eig_P:.4g}): the paper's stability argument does not cover this design")
+    try:  # is it P (not retuned with K) or K itself?
+        P2, _, rep2 = observer.design(Q, eps, lmi["L"], K=K)
+    except ImportError:  # no cvxpy: say what is known
+        return [msg]
+    except ValueError:
+        return [msg + "; no P satisfies (17) for this K"]
+    if not rep2.ok:
+        return [msg]
+    return [msg + f"; for this K a P that satisfies (17) exists (least trace: ||P||^2 = "
+            f"{np.linalg.norm(P2, 2) ** 2:.4g}, the design's {np.linalg.norm(P, 2) ** 2:.4g}; observer.design(..., K=K)), "
+            "and the c-hat law (60) would use it"]
 
 
 def load_gains(path: str | os.PathLike[str], sc: Any, preset: str | None = None, controller: str = "dsc",

@@ -1,5 +1,7 @@
 """Fuzzy state observer (15)/(16) and the matrix inequality (17)/(18), S-5."""
 
+import importlib.util
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -117,3 +119,32 @@ def test_design_n3():
     _check_design(P, K, rep, Q, eps, L)
     P, K, rep = observer.design(Q, eps, L, k_max=100.0)
     _check_design(P, K, rep, Q, eps, L, k_max=100.0)
+
+
+def test_design_for_a_given_gain():
+    """Given K, design solves for P alone: the paper's K admits a P (17); a K that makes A unstable admits none."""
+    pytest.importorskip("cvxpy")
+    P, K, rep = observer.design(Q_PAPER, EPS, L_PAPER, K=K_PAPER)
+    np.testing.assert_array_equal(K, K_PAPER)
+    _check_design(P, K, rep, Q_PAPER, EPS, L_PAPER)
+    assert np.trace(P) <= np.trace(P_PAPER)  # the least-trace P for the paper's K
+    with pytest.raises(ValueError, match="infeasible"):
+        observer.design(Q_PAPER, EPS, L_PAPER, K=[-3.0, -2.0])
+    with pytest.raises(ValueError, match="not both"):
+        observer.design(Q_PAPER, EPS, L_PAPER, K=K_PAPER, k_max=10.0)
+
+
+def test_observer_warnings_of_a_design():
+    """jaxdsc.runs.observer_warnings: nothing for the paper's design; for a tuned K kept with the paper's P,
+    the failure of (17) and the P that would satisfy it; for an unstable A, that."""
+    from jaxdsc import presets, runs
+
+    g = presets.paper_gains()
+    assert runs.observer_warnings(g, presets.PAPER_LMI) == []
+    tuned = g.replace(K=np.asarray([4.51, 86.62]))
+    (w,) = runs.observer_warnings(tuned, presets.PAPER_LMI)
+    assert "fail the matrix inequality (17)" in w
+    if importlib.util.find_spec("cvxpy"):
+        assert "a P that satisfies (17) exists" in w
+    (w,) = runs.observer_warnings(g.replace(K=np.asarray([-3.0, -2.0])))
+    assert "unstable" in w

@@ -1,0 +1,55 @@
+"""Reading XLA's compiled program: how many kernels one step of the scan runs.
+
+A *kernel* is an instruction of the compiled HLO that does work of its own: a fusion, a copy, a
+concatenate, a gather, a custom call, ... (on a CPU each is a loop nest; on a GPU each is a kernel
+launch, unless the while loop runs as a command buffer / CUDA graph).  Bookkeeping instructions
+(parameter, get-tuple-element, tuple, constant, bitcast) are not kernels.  The step is the body of
+the innermost while loop of the scan (the record-interval loop around it runs once per record).
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+
+BOOKKEEPING = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast", "after-all"}
+
+
+def computations(hlo: str) -> dict[str, list[str]]:
+    """{computation name: its instruction lines} of an HLO module's text."""
+    comps: dict[str, list[str]] = {}
+    cur = None
+    for line in hlo.splitlines():
+        if line and not line.startswith(" ") and line.rstrip().endswith("{"):
+            m = re.match(r"^(?:ENTRY )?%?([^\s(]+)", line)
+            cur = m.group(1) if m else None
+            if cur is not None:
+                comps[cur] = []
+        elif cur is not None and line.startswith("  ") and " = " in line:
+            comps[cur].append(line.strip())
+    return comps
+
+
+def _op(line: str) -> str:
+    m = re.search(r"\s([a-z][a-z\-]*)\(", line.split(" = ", 1)[1])
+    return m.group(1) if m else "?"
+
+
+def step_kernels(hlo: str) -> dict[str, object]:
+    """Kernels per step: {'kernels': n, 'ops': {op: count}, 'while_loops': k, 'command_buffer': bool}
+    for the innermost while body of ``hlo`` (the text of ``jit(f).lower(...).compile().as_text()``)."""
+    comps = computations(hlo)
+    bodies = [m.group(1) for lines in comps.values() for line in lines
+              for m in [re.search(r"\bwhile\(.*body=%?([^\s,)]+)", line)] if m]
+    if not bodies:
+        raise ValueError("no while loop in the compiled program")
+
+    def depth(name: str, seen: frozenset = frozenset()) -> int:  # how many while loops nest below
+        inner = [m.group(1) for line in comps.get(name, []) for m in [re.search(r"\bwhile\(.*body=%?([^\s,)]+)", line)] if m]
+        return 0 if not inner else 1 + max(depth(b, seen | {name}) for b in inner if b not in seen)
+
+    body = min(bodies, key=depth)  # innermost: no while loop inside
+    ops = Counter(_op(line) for line in comps[body])
+    kernels = {op: c for op, c in ops.items() if op not in BOOKKEEPING}
+    return {"kernels": sum(kernels.values()), "ops": dict(sorted(kernels.items(), key=lambda x: -x[1])),
+            "while_loops": len(bodies), "command_buffer": "command_buffer" in hlo or "command-buffer" in hlo}

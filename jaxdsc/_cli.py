@@ -44,17 +44,6 @@ def nonneg_float(text: str) -> float:
     return x
 
 
-def positive_int(text: str) -> int:
-    """An integer >= 1."""
-    try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if x < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1 (got {text!r})")
-    return x
-
-
 def int_at_least(lo: int):  # noqa: ANN201
     """An argparse type: an integer >= ``lo``."""
     def parse(text: str) -> int:
@@ -63,7 +52,10 @@ def int_at_least(lo: int):  # noqa: ANN201
         except ValueError:
             raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
         if x < lo:
-            raise argparse.ArgumentTypeError(f"must be >= {lo} (got {x})")
+            raise argparse.ArgumentTypeError(f"must be an integer >= {lo} (got {text!r})")
         return x
 
     return parse
+
+
+positive_int = int_at_least(1)  # an integer >= 1

@@ -51,6 +51,15 @@ def atomic_write_text(path: str | os.PathLike[str], text: str, encoding: str = "
     return atomic_write_bytes(path, text.encode(encoding))
 
 
+def atomic_savez(path: str | os.PathLike[str], arrays: Mapping[str, Any]) -> Path:
+    """``np.savez`` of ``arrays`` to ``path`` atomically; returns the path."""
+    import numpy as np
+
+    with atomic_open(path) as f:
+        np.savez(f, **arrays)
+    return Path(path)
+
+
 def jsonable(x: Any) -> Any:
     """A copy of ``x`` that strict JSON can hold: NumPy / JAX arrays and scalars become Python
     numbers and lists, paths strings, tuples lists, mapping keys strings, and non-finite floats

@@ -816,14 +816,6 @@ def auto_envelope_dt(t_final: float, dt: float, max_points: int = 500) -> float:
     return k * dt
 
 
-def _save_npz(path: Any, arrays: Mapping[str, np.ndarray]) -> Any:
-    from ._io import atomic_open
-
-    with atomic_open(path) as f:
-        np.savez(f, **arrays)
-    return path
-
-
 def envelopes(study: Study) -> tuple[dict[str, dict[str, Any]], str]:
     """Percentile bands of z1 per design (:func:`jaxdsc.stats.envelope` over the non-diverged
     samples) and which samples they rest on: all samples when z1 was recorded for every sample
@@ -861,7 +853,7 @@ def write_study(out: Any, study: Study, info: Mapping[str, Any], fmt: str = "png
     from pathlib import Path
 
     from . import plotting
-    from ._io import atomic_write_text, dumps
+    from ._io import atomic_savez, atomic_write_text, dumps
 
     out = Path(out)
     if study.params is None:
@@ -870,8 +862,8 @@ def write_study(out: Any, study: Study, info: Mapping[str, Any], fmt: str = "png
     labels = study.labels
     index = np.arange(study.n)
     for lab in labels:
-        written.append(_save_npz(out / f"metrics_{lab}.npz", {"index": index, **study.metrics[lab]}))
-    written.append(_save_npz(out / "params.npz", {"index": index, **study.params}))
+        written.append(atomic_savez(out / f"metrics_{lab}.npz", {"index": index, **study.metrics[lab]}))
+    written.append(atomic_savez(out / "params.npz", {"index": index, **study.params}))
     t = None if study.t is None else np.asarray(study.t)
     for lab in labels if t is not None else ():
         kw = study.kept[lab]
@@ -882,7 +874,7 @@ def write_study(out: Any, study: Study, info: Mapping[str, Any], fmt: str = "png
         for f in ("z1", "v"):
             arrays[f"worst_{f}"] = np.array([r[f] for _, _, r in kw["worst"]]).reshape(-1, t.size)
             arrays[f"random_{f}"] = np.array([r[f] for _, r in kw["random"]]).reshape(-1, t.size)
-        written.append(_save_npz(out / f"kept_{lab}.npz", arrays))
+        written.append(atomic_savez(out / f"kept_{lab}.npz", arrays))
 
     env, source = envelopes(study)
     if env:
@@ -891,7 +883,7 @@ def write_study(out: Any, study: Study, info: Mapping[str, Any], fmt: str = "png
             for q in ("p5", "p50", "p95"):
                 env_arrays[f"{lab}_{q}"] = e[q]
             env_arrays[f"{lab}_n_used"] = np.array(e["n_used"])
-        written.append(_save_npz(out / "envelopes.npz", env_arrays))
+        written.append(atomic_savez(out / "envelopes.npz", env_arrays))
 
     cols = stats.param_columns(study.params)
     sens = {lab: stats.sensitivity(cols, study.metrics[lab][stats.SENSITIVITY_METRIC],

@@ -248,7 +248,7 @@ def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
     j, aux = tune.batch_cost(space)(u, batch, weights)  # cached per gain space: one program per space
     aux = {k: np.asarray(v) for k, v in aux.items()}
     out: dict[str, Any] = {"cost": float(j)}
-    for k in ("track", "late", "effort", "chatter", "sat", "peak"):
+    for k in tune.COST_TERMS:
         out[k] = float(np.mean(aux[k]))
     out["rms_z1"] = float(np.mean(aux["rms_z1"]))
     out["rms_z1_max"] = float(np.max(aux["rms_z1"]))
@@ -560,8 +560,8 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
     nominal_runs = {label: nominal_rollout(eval_sc, g, weights) for label, g in gains_of.items()}
     nominal = {label: nominal_stats(r, eval_sc, weights) for label, r in nominal_runs.items()}
     eval_wall = time.perf_counter() - t0 + eval_wall_paper
-    lmi = presets.LMI_DATA.get(preset)
-    for w in observer_warnings(tuned_gains, lmi):
+    tuned_warnings = observer_warnings(tuned_gains, presets.LMI_DATA.get(preset))
+    for w in tuned_warnings:
         warn(f"tuned design: {w}")
 
     title = f"{preset}, nominal plant, dt = {eval_dt:g} s, T = {ev.horizon:g} s: paper vs tuned gains"
@@ -631,7 +631,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
         },
         "costs": results,
         "nominal": nominal,
-        "observer_warnings": observer_warnings(tuned_gains, lmi),
+        "observer_warnings": tuned_warnings,
         "baseline_trace": baseline["trace"] if baseline is not None else None,
         "simulations": sims,
         "settings": all_settings,

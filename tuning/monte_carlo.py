@@ -136,16 +136,17 @@ def _jax_started() -> bool:
         return True
 
 
+def fail(msg: str) -> int:
+    print(f"{PROG}: error: {msg}", file=sys.stderr)
+    return 2
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def say(msg: str) -> None:
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
-
-    def fail(msg: str) -> int:
-        print(f"{PROG}: error: {msg}", file=sys.stderr)
-        return 2
 
     n_cpu = args.cpu_devices or (0 if args.distributed else (os.cpu_count() or 1))
     if n_cpu > 1 and not _jax_started() and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
@@ -211,17 +212,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, OSError) as e:
         return fail(str(e))
 
-    n = args.n
-    chunk = min(args.chunk, n)
     shard = args.shard or (n_cpu > 1 and jax.default_backend() == "cpu" and len(jax.local_devices()) > 1)
-    n_dev = len(jax.local_devices()) if shard else 1
-    n_rec = sc.config.n_records
-    record_all = ("z1",) if n * n_rec <= args.envelope_max_values else ()
-    keep_random = min(args.keep_random, n)
     lock = lock_dir(out) if writer else contextlib.nullcontext(out)
     try:
         with lock:
-            return _study(args, sc, designs, unc, filled, n, chunk, shard, n_dev, record_all, keep_random, say, fail)
+            return _study(args, sc, designs, unc, filled, shard, say)
     except DirectoryInUse as e:
         return fail(str(e))
     except KeyboardInterrupt:
@@ -230,15 +225,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-def _study(args: argparse.Namespace, sc: Any, designs: dict[str, Any], unc: Any, filled: tuple[str, ...], n: int,
-           chunk: int, shard: bool, n_dev: int, record_all: tuple[str, ...], keep_random: int, say: Any,
-           fail: Any) -> int:
+def _study(args: argparse.Namespace, sc: Any, designs: dict[str, Any], unc: Any, filled: tuple[str, ...], shard: bool,
+           say: Any) -> int:
+    """The study itself, in a folder this process holds (or, in a distributed job, only reads)."""
     import jax
 
     import jaxdsc
     from jaxdsc import montecarlo as mc
+    from jaxdsc._io import atomic_savez
 
     out, writer = args.out, jax.process_index() == 0
+    n = args.n
+    chunk = min(args.chunk, n)
+    n_dev = len(jax.local_devices()) if shard else 1
+    record_all = ("z1",) if n * sc.config.n_records <= args.envelope_max_values else ()
+    keep_random = min(args.keep_random, n)
     ckpt = out / CHECKPOINT
     state = None
     if ckpt.exists():
@@ -273,7 +274,7 @@ def _study(args: argparse.Namespace, sc: Any, designs: dict[str, Any], unc: Any,
 
     def on_chunk(done: int, st: dict[str, np.ndarray]) -> None:
         if writer:
-            mc._save_npz(ckpt, st)
+            atomic_savez(ckpt, st)
         counter["n"] += 1
         if bar is not None:
             bar.update(done - bar.n)

@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from _results import machine, write_section  # noqa: I001
 
@@ -56,13 +55,11 @@ PID_START = dict(kp=50.0, ki=50.0, kd=10.0, tf=0.01, kaw=10.0)
 def _step_program(n: int, controller: str, batch: int, reps: int) -> tuple[Any, Any, dict[str, float]]:
     """A compiled ``reps``-step loop of one order-n chain batch, its start state, flops and compile time."""
     b = sim.to_batch_last(scenario.stack([presets.chain(n, controller)] * batch))
-    s0 = sim.init_state(b)
-    a = jax.vmap(b.controller.prepare, in_axes=-1)(b.gains)
-    lim = jnp.asarray(25.0, jnp.float32)
-    ca = jax.jit(lambda s: sim.step(b, a, s0.dyn, lim, s)).lower(s0).compile().cost_analysis()
+    prep, s0 = sim.prepare(b)
+    ca = jax.jit(lambda s: sim.step(prep, s)).lower(s0).compile().cost_analysis()
     flops = float((ca[0] if isinstance(ca, list) else ca).get("flops", float("nan")))
     t0 = time.perf_counter()
-    fk = jax.jit(lambda s: jax.lax.fori_loop(0, reps, lambda _, c: sim.step(b, a, s0.dyn, lim, c), s))
+    fk = jax.jit(lambda s: jax.lax.fori_loop(0, reps, lambda _, c: sim.step(prep, c), s))
     jax.block_until_ready(fk(s0))
     return fk, s0, {"flops_per_loop_step": flops / batch, "compile_s": time.perf_counter() - t0}
 

@@ -59,14 +59,18 @@ def measure(bs: list[int], horizon: float, reps: int) -> list[dict]:
             jax.block_until_ready(fn(batch))
             best = min(best, time.perf_counter() - t0)
         bl = sim.to_batch_last(batch)
-        if hasattr(bl, "controller"):  # the controller protocol
-            a = jax.vmap(bl.controller.prepare, in_axes=-1)(bl.gains)
-        else:  # revisions before it
-            from jaxdsc import controller
+        if hasattr(sim, "prepare"):  # step(prepared, state)
+            prep, s0 = sim.prepare(bl)
+            one = functools.partial(sim.step, prep)
+        else:  # revisions before it: step(sc, a, safe, v_limit, state)
+            if hasattr(bl, "controller"):  # the controller protocol
+                a = jax.vmap(bl.controller.prepare, in_axes=-1)(bl.gains)
+            else:
+                from jaxdsc import controller
 
-            a = jax.vmap(controller.c_law_gain)(batch.gains)
-        s0 = sim.init_state(bl)
-        one = functools.partial(sim.step, bl, a, s0.dyn, jnp.asarray(25.0, jnp.float32))
+                a = jax.vmap(controller.c_law_gain)(batch.gains)
+            s0 = sim.init_state(bl)
+            one = functools.partial(sim.step, bl, a, s0.dyn, jnp.asarray(25.0, jnp.float32))
         ca = jax.jit(one).lower(s0).compile().cost_analysis()
         ca = ca[0] if isinstance(ca, list) else ca
         rows.append({"b": b, "kernels": k["kernels"], "ops": k["ops"], "flops": float(ca["flops"]) / b,

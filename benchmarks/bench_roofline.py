@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from _results import machine, timed, write_section  # noqa: I001
 
 import jaxdsc
-from jaxdsc import controller, scenario, sim
+from jaxdsc import scenario, sim
 
 N_STUDY, T_STUDY = 10_000, 50.0  # the issue's study
 TARGET_S = 100.0  # ... in about 100 s
@@ -37,11 +37,8 @@ def step_cost(b: int) -> dict[str, float]:
     """XLA cost analysis of one batch-last step at batch b, per trajectory."""
     sc = scenario.as_float(jaxdsc.presets.yue2017(t_final=1.0))
     batch = scenario.broadcast(sc, b)
-    a = jax.vmap(controller.c_law_gain)(batch.gains)
-    bl = sim.to_batch_last(batch)
-    s0 = sim.init_state(bl)
-    v_limit = jnp.asarray(25.0, jnp.float32)
-    fn = jax.jit(lambda s: sim.step(bl, a, s0.dyn, v_limit, s))
+    prep, s0 = sim.prepare(sim.to_batch_last(batch))
+    fn = jax.jit(lambda s: sim.step(prep, s))
     ca = fn.lower(s0).compile().cost_analysis()
     ca = ca[0] if isinstance(ca, list) else ca
     return {k: float(ca.get(k, 0.0)) / b for k in ("flops", "transcendentals")}

@@ -40,11 +40,13 @@ def all0(x: Array) -> Array:
     return functools.reduce(jnp.logical_and, [x[i] for i in range(x.shape[0])])
 
 
-def softmax0(x: Array) -> Array:
-    """Softmax over axis 0 (max-shifted, like ``jax.nn.softmax``)."""
-    m = jax.lax.stop_gradient(max0(x))
+def softmax0(x: Array, shift: Array | None = None) -> Array:
+    """Softmax over axis 0, shifted by ``shift`` (default: the max over axis 0, like
+    ``jax.nn.softmax``; any shift with ``x - shift`` bounded above keeps it finite and exact).
+    The normaliser is computed once, as a reciprocal."""
+    m = jax.lax.stop_gradient(max0(x) if shift is None else shift)
     e = jnp.exp(x - m[None])
-    return e / sum0(e)[None]
+    return e * (1.0 / sum0(e))[None]
 
 
 def rows(x: Array, idx: tuple[int, ...]) -> Array:

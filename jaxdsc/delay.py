@@ -75,15 +75,25 @@ def locate(k: Array, lag: Array, frac: float | Array, length: int) -> tuple[Arra
 
 
 def _slots(k: Array, j: Array, length: int) -> Array:
-    """Columns of nodes k + j and k + j + 1 for offsets j (P, S, *batch): (S, 2P, *batch) int32."""
-    i0 = (k + j) % length
-    i1 = (k + j + 1) % length
-    return jnp.moveaxis(jnp.concatenate([i0, i1], axis=0), 0, 1)
+    """Columns of nodes k + j and k + j + 1 for offsets j (P, S, *batch) of :func:`locate`:
+    (2P, S, *batch) int32.  ``j`` lies in [-(L - 2), 0] (:func:`locate` clips it), so one
+    conditional add wraps the column into [0, L) (no integer remainder per element)."""
+    c0 = jnp.asarray(k % length, jnp.int32) + j
+    c0 = jnp.where(c0 < 0, c0 + length, c0)
+    return jnp.concatenate([c0, jnp.where(c0 == length - 1, 0, c0 + 1)])
 
 
-def _gather(buf: Array, idx: Array) -> tuple[Array, Array]:
-    """Buffer values at the slots ``idx`` (S, 2P, *batch) -> (b0, b1), each (P, S, *batch)."""
-    vals = jnp.moveaxis(jnp.take_along_axis(buf, idx, axis=1), 1, 0)
+def _index(cols: Array, shape: tuple[int, ...]) -> tuple[Array, ...]:
+    """Full index tuple into a buffer of ``shape`` (S, L, *batch) for the columns ``cols`` (2P, S, *batch)."""
+    nb = len(shape) - 2
+    row = jnp.arange(shape[0]).reshape((1, shape[0]) + (1,) * nb)
+    lanes = [jnp.arange(n).reshape((1, 1) + tuple(n if i == a else 1 for i in range(nb))) for a, n in enumerate(shape[2:])]
+    return (row, cols, *lanes)
+
+
+def _gather(buf: Array, cols: Array) -> tuple[Array, Array]:
+    """Buffer values in the columns ``cols`` (2P, S, *batch) -> (b0, b1), each (P, S, *batch)."""
+    vals = buf.at[_index(cols, buf.shape)].get(mode="promise_in_bounds")
     p = vals.shape[0] // 2
     return vals[:p], vals[p:]
 
@@ -141,10 +151,8 @@ def _write_gather_bwd(res, cts):  # type: ignore[no-untyped-def]
     ct_buf = jax.lax.dynamic_update_slice_in_dim(  # 1. deferred zeroing of column k + 1
         ct_buf, jnp.zeros_like(ct_buf[:, :1]), (k + 1) % length, axis=1
     )
-    contrib = jnp.moveaxis(jnp.concatenate([ct_vals * (1.0 - w), ct_vals * w], axis=0), 0, 1)  # (S, 2P, *b)
-    grids = jnp.meshgrid(*[jnp.arange(d) for d in idx.shape], indexing="ij")
-    grids[1] = idx
-    ct_buf = ct_buf.at[tuple(grids)].add(contrib)  # 2. in-place scatter-add of the reads
+    contrib = jnp.concatenate([ct_vals * (1.0 - w), ct_vals * w], axis=0)  # (2P, S, *batch), like idx
+    ct_buf = ct_buf.at[_index(idx, ct_buf.shape)].add(contrib, mode="promise_in_bounds")  # 2. in-place scatter-add
     ct_sample = jax.lax.dynamic_index_in_dim(ct_buf, slot, axis=1, keepdims=False)  # 3. read last
     return ct_buf, None, ct_sample, None, ct_vals * db
 

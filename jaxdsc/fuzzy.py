@@ -109,9 +109,33 @@ def basis_lead(x: Array, rules: FuzzyRules) -> Array:
     out = jnp.asarray(d * const, dtype).reshape((-1,) + tail) + sum0(x)[None] * jnp.asarray(
         lin, dtype
     ).reshape((-1,) + tail)
+    shift = None
     if np.any(quad != 0.0):
         out = out + sum0(x * x)[None] * jnp.asarray(quad, dtype).reshape((-1,) + tail)
-    return softmax0(out)
+    elif _envelope_gap(d * const, lin) <= _SHIFT_GAP_MAX:
+        # equal widths: log w_l is linear in sum(x), so the rules of the extreme slopes bound the
+        # max from below within a static gap; shifting by them needs 2 rows instead of Q
+        lo, hi = int(np.argmin(lin)), int(np.argmax(lin))
+        shift = jnp.maximum(out[lo], out[hi])
+    return softmax0(out, shift)
+
+
+_SHIFT_GAP_MAX = 30.0  # exp(30) ~ 1e13: far from overflow in float32
+
+
+def _envelope_gap(const: np.ndarray, lin: np.ndarray) -> float:
+    """max over s of [max_l (const_l + lin_l s) - max(line of min slope, line of max slope)(s)]:
+    how far the max of the lines rises above the two extreme-slope lines (attained where two
+    lines cross).  Static (NumPy)."""
+    lo, hi = int(np.argmin(lin)), int(np.argmax(lin))
+    s = [0.0]
+    for i in range(len(lin)):
+        for j in range(len(lin)):
+            if lin[i] != lin[j]:
+                s.append((const[j] - const[i]) / (lin[i] - lin[j]))
+    s = np.asarray(s)
+    lines = const[:, None] + lin[:, None] * s[None]
+    return float(np.max(lines.max(axis=0) - np.maximum(lines[lo], lines[hi])))
 
 
 def input_dims(n: int) -> tuple[int, ...]:

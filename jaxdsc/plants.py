@@ -20,6 +20,7 @@ JAX-traceable; delay callables take a scalar time and return (n_disc,) / (n_dist
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -137,8 +138,11 @@ def rhs(plant: Plant, params: PlantParams, x: Array, phi: Array, xd: Array, inte
     """dx/dt of the plant, eq. (1) generalised (see module docstring).  Returns (n, *batch)."""
     chain = jnp.concatenate([x[1:], jnp.asarray(phi)[None]])
     out = chain + plant.f(params.coeffs, x) + plant.h(params.coeffs, xd)
-    if plant.n_dist:
-        out = out + jnp.tensordot(jnp.asarray(plant.dist_matrix(), x.dtype), integrals, axes=1)
+    if plant.n_dist:  # route each distributed integral to its row (static, no matrix product)
+        zero = jnp.zeros_like(integrals[0])
+        out = out + jnp.stack([
+            functools.reduce(jnp.add, [integrals[k] for k, rk in enumerate(plant.dist_rows) if rk == r], zero)
+            for r in range(plant.n)])
     return out
 
 

@@ -17,6 +17,7 @@ tuner and Monte Carlo are thin layers over it.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Sequence
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _ops, delay, hysteresis, plants
-from ._pytree import pytree_dataclass
+from ._pytree import pytree_dataclass, static_field
 from .controller import ControllerState
 from .scenario import Scenario, SimConfig, as_float, batch_shape, history_length, validate
 
@@ -77,20 +78,108 @@ class Dyn:
     ctrl: ControllerState | Any
 
 
+INTEGRAL_FIELDS = tuple(f.name for f in dataclasses.fields(Integrals))
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Static row layout of the packed carry :attr:`SimState.z`, shape (N, *batch).
+
+    Rows: the integrated state :class:`Dyn` (its leaves in tree order, each flattened to rows:
+    ``n_dyn`` rows in all), then u, v_prev, the integrals (:data:`INTEGRAL_FIELDS` order) and
+    t_diverged.  One array lets the RK4 combine, the divergence check and the freeze of a
+    diverged loop run as one vectorised loop each, and the scan carry one buffer.
+    """
+
+    treedef: Any
+    shapes: tuple[tuple[int, ...], ...]
+
+    @staticmethod
+    def of(dyn: Dyn, nb: int) -> Layout:
+        leaves, treedef = jax.tree.flatten(dyn)
+        return Layout(treedef, tuple(tuple(x.shape[: x.ndim - nb]) for x in leaves))
+
+    @property
+    def n_dyn(self) -> int:
+        return sum(math.prod(s) for s in self.shapes)
+
+    @property
+    def rows(self) -> int:
+        return self.n_dyn + 3 + len(INTEGRAL_FIELDS)
+
+    def pack(self, dyn: Dyn, nb: int) -> Array:
+        """The state's rows, (n_dyn, *batch)."""
+        return jnp.concatenate([_ops.flatten_lead(x, nb) for x in jax.tree.leaves(dyn)])
+
+    def unpack(self, z: Array) -> Dyn:
+        """The state from the first ``n_dyn`` rows of ``z`` (static slices)."""
+        batch = z.shape[1:]
+        leaves, o = [], 0
+        for shape in self.shapes:
+            size = math.prod(shape)
+            leaves.append(z[o : o + size].reshape(shape + batch))
+            o += size
+        return jax.tree.unflatten(self.treedef, leaves)
+
+
 @pytree_dataclass
 class SimState:
-    """``lax.scan`` carry.  k: node index; dyn: states at node k; u, v_prev: hysteresis offset
-    φ - c v and control at node k - 1; buf: (S, L) ring buffer; acc: integrals; diverged,
-    t_diverged: divergence flag and the time it was raised (inf if never)."""
+    """``lax.scan`` carry.  k: node index; z: the packed float carry (:class:`Layout`), read as
+    ``dyn`` (states at node k), ``u`` and ``v_prev`` (hysteresis offset φ - c v and control at
+    node k - 1), ``acc`` (integrals) and ``t_diverged`` (the time divergence was flagged, inf if
+    never); buf: (S, L, *batch) ring buffer; diverged: the divergence flag."""
 
     k: Array
-    dyn: Dyn
-    u: Array
-    v_prev: Array
-    buf: Array
-    acc: Integrals
+    z: Array
     diverged: Array
-    t_diverged: Array
+    buf: Array | None
+    layout: Layout = static_field()
+
+    @property
+    def dyn(self) -> Dyn:
+        return self.layout.unpack(self.z)
+
+    @property
+    def u(self) -> Array:
+        return self.z[self.layout.n_dyn]
+
+    @property
+    def v_prev(self) -> Array:
+        return self.z[self.layout.n_dyn + 1]
+
+    @property
+    def acc(self) -> Integrals:
+        o = self.layout.n_dyn + 2
+        return Integrals(*(self.z[o + i] for i in range(len(INTEGRAL_FIELDS))))
+
+    @property
+    def t_diverged(self) -> Array:
+        return self.z[-1]
+
+
+@pytree_dataclass
+class EffortLimits:
+    """The cost's settings the loop itself needs (traced scalars, see :class:`Integrals`):
+    M of the effort penalty (``v_limit``) and the softness (v units) of the smooth peak (``v_soft``)."""
+
+    v_limit: Array
+    v_soft: Array
+
+
+@pytree_dataclass
+class Prepared:
+    """Per-run constants of :func:`step`, derived once before the scan (:func:`prepare`).
+
+    sc: the scenario (batch-last when batched); a: the controller's constants
+    (``controller.prepare``, e.g. a = 16 ς ε ||P||² of the ĉ law); safe: (n_dyn, *batch) the
+    packed initial state, substituted once a loop has diverged (so no inf/NaN is ever computed on
+    a frozen trajectory); limits: :class:`EffortLimits`.
+    """
+
+    sc: Scenario
+    a: Any
+    safe: Array
+    limits: EffortLimits
 
 
 @pytree_dataclass
@@ -171,10 +260,10 @@ def measurement_noise(sc: Scenario, k: Array) -> Array | None:
     return nz.std * draw.reshape(b)
 
 
-def _zero_integrals(dtype: Any, batch: tuple[int, ...]) -> Integrals:
+def _zero_integrals(dtype: Any, batch: tuple[int, ...]) -> list[Array]:
     z = jnp.zeros(batch, dtype)
     # lse_v starts at a large finite negative number (exp of it is 0; -inf would NaN gradients)
-    return Integrals(z, z, z, z, z, jnp.full(batch, -1e4, dtype), z, z, z)
+    return [jnp.full(batch, -1e4, dtype) if f == "lse_v" else z for f in INTEGRAL_FIELDS]
 
 
 def init_state(sc: Scenario) -> SimState:
@@ -198,39 +287,48 @@ def init_state(sc: Scenario) -> SimState:
         [jnp.zeros((sc.plant.n_disc,) + b, dtype), _lead(sc.plant.m(sc.params.coeffs, sc.history), n_dist, b)]
     )
     buf = delay.detach_first(delay.init_buffer(hist, history_length(sc), sc.config.dt, slopes))
-    return SimState(
-        k=jnp.zeros((), jnp.int32),
-        dyn=dyn,
-        u=u0,
-        v_prev=v0,
-        buf=buf,
-        acc=_zero_integrals(dtype, b),
-        diverged=jnp.zeros(b, bool),
-        t_diverged=jnp.full(b, jnp.inf, dtype),
-    )
+    layout = Layout.of(dyn, len(b))
+    rest = [u0, v0, *_zero_integrals(dtype, b), jnp.full(b, jnp.inf, dtype)]
+    z = jnp.concatenate([layout.pack(dyn, len(b)), jnp.stack(rest)])
+    return SimState(k=jnp.zeros((), jnp.int32), z=z, diverged=jnp.zeros(b, bool), buf=buf, layout=layout)
+
+
+def prepare(sc: Scenario, v_limit: float | Array = 25.0, v_soft: float | Array = 0.5,
+            a: Any = None) -> tuple[Prepared, SimState]:
+    """The per-run constants of :func:`step` and the initial carry, for one loop or a batch-last
+    scenario (one trailing batch axis).  ``a``: the controller's constants, if already computed
+    (default: ``controller.prepare`` of the gains)."""
+    if a is None:
+        prep_fn = sc.controller.prepare
+        a = jax.vmap(prep_fn, in_axes=-1)(sc.gains) if _batch(sc) else prep_fn(sc.gains)
+    s0 = init_state(sc)
+    dtype = sc.x0.dtype
+    limits = EffortLimits(jnp.asarray(v_limit, dtype), jnp.asarray(v_soft, dtype))
+    return Prepared(sc=sc, a=a, safe=s0.z[: s0.layout.n_dyn], limits=limits), s0
 
 
 def _derivative(
-    sc: Scenario, a: Array, noise: Array | None, t: Array, loc: tuple[Array, Array, Array],
+    prep: Prepared, noise: Array | None, t: Array, loc: tuple[Array, Array, Array],
     node_sig: Array, dyn: Dyn, u_ref: Array, v_ref: Array,
 ) -> tuple[Dyn, tuple[Array, Any, Array]]:
     """d(dyn)/dt at one RK stage; also returns (v, aux, u_stage).  ``loc`` = (inside, w_in, past)
-    of the stage's delayed reads (:func:`_read_stages`); ``noise``: this step's noise on y;
-    ``a``: the controller's per-run constants (``controller.prepare``)."""
+    of the stage's delayed reads (:func:`_read_stages`); ``noise``: this step's noise on y."""
+    sc = prep.sc
     plant, p = sc.plant, sc.params
     x, F = dyn.x, dyn.F
     sig = delay.combine(*loc, node_sig, _signals(sc, x, F))
     xd = sig[: plant.n_disc]
     integrals = F - sig[plant.n_disc :]  # ∫_{t-d}^{t} m = F(t) - F(t-d)
-    y = x[0] if noise is None else x[0] + noise  # measured output
+    y_m = x[0] if noise is None else x[0] + noise  # measured output
     v, aux = _control_at(sc, dyn, t, noise)
     cfg = sc.config
     u = hysteresis.segment(u_ref, v_ref, v, p.hysteresis, cfg.stroke_width)  # backlash update, S-2
     phi = hysteresis.output(u, v, p.hysteresis)
+    b = _batch(sc)
     d = Dyn(
-        x=_lead(plants.rhs(plant, p, x, phi, xd, integrals), plant.n, _batch(sc)),  # eq. (1) / (74)
-        F=_lead(plant.m(p.coeffs, x), plant.n_dist, _batch(sc)),
-        ctrl=sc.controller.derivatives(sc, a, dyn.ctrl, aux, y, v),
+        x=_lead(plants.rhs(plant, p, x, phi, xd, integrals), plant.n, b),  # eq. (1) / (74)
+        F=_lead(plant.m(p.coeffs, x), plant.n_dist, b),
+        ctrl=sc.controller.derivatives(sc, prep.a, dyn.ctrl, aux, y_m, v),
     )
     return d, (v, aux, u)
 
@@ -261,117 +359,95 @@ def _read_stages(
     return buf, [(lc[0], lc[1], past[i]) for i, lc in enumerate(locs)]
 
 
-def _axpy(a: Any, x: Dyn, y: Dyn) -> Dyn:
-    return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
+def _node(prep: Prepared, s: SimState) -> tuple[Array, Array]:
+    """The packed state a step starts from (``prep.safe`` once diverged) and the node sample
+    (S, *batch) it writes into the ring buffer."""
+    y0 = jnp.where(s.diverged, prep.safe, s.z[: s.layout.n_dyn])
+    dyn0 = s.layout.unpack(y0)
+    return y0, _signals(prep.sc, dyn0.x, dyn0.F)
 
 
-def _stack_lead(tree: Any, nb: int) -> Array:
-    """All values of a tree as one (N, *batch) array (batch axes last)."""
-    return jnp.concatenate([_ops.flatten_lead(x, nb) for x in jax.tree.leaves(tree)])
+def step(prep: Prepared, s: SimState, buffer_vjp: bool = False, remat: bool | None = None) -> SimState:
+    """One RK4 step of the closed loop (pure): (prepared constants, carry) -> carry.
 
-
-def _all_finite(tree: Any, nb: int) -> Array:
-    """Per trajectory (the last ``nb`` axes are batch axes): every value finite."""
-    return _ops.all0(jnp.isfinite(_stack_lead(tree, nb)))
-
-
-def _max_abs(tree: Any, nb: int) -> Array:
-    """Per trajectory: the largest |value| over the tree."""
-    return _ops.max0(jnp.abs(_stack_lead(tree, nb)))
-
-
-def _node(sc: Scenario, safe: Dyn, dyn: Dyn, diverged: Array) -> tuple[Dyn, Array]:
-    """The states a step starts from (``safe`` once diverged) and the node sample (S, *batch)
-    it writes into the ring buffer."""
-    dyn0 = jax.tree.map(lambda a_, b_: jnp.where(diverged, a_, b_), safe, dyn)
-    return dyn0, _signals(sc, dyn0.x, dyn0.F)
-
-
-def step(
-    sc: Scenario, a: Array, safe: Dyn, v_limit: Array, s: SimState, buffer_vjp: bool = False,
-    v_soft: Array | float = 0.5, remat: bool | None = None,
-) -> SimState:
-    """One RK4 step of the closed loop (pure).  ``a`` = 16 ς ε ||P||²; ``safe`` is a finite
-    state substituted once diverged (so no inf/NaN is ever computed on a frozen trajectory);
-    ``v_limit`` is M of the effort-penalty integral, ``v_soft`` the softness (v units) of the
-    smooth peak ``Integrals.lse_v``; ``buffer_vjp`` uses the ring buffer's custom
-    VJP (fast reverse mode, no forward mode); ``remat`` (default: ``buffer_vjp``) checkpoints
-    the RK stages, so reverse mode keeps only the step's small inputs and recomputes them."""
-    cfg = sc.config
-    h = cfg.dt
-    dtype = s.dyn.x.dtype
+    ``buffer_vjp`` uses the ring buffer's custom VJP (fast reverse mode, no forward mode);
+    ``remat`` (default: ``buffer_vjp``) checkpoints the RK stages, so reverse mode keeps only the
+    step's small inputs and recomputes them."""
+    sc = prep.sc
+    h = sc.config.dt
     k = s.k
-    t = k.astype(dtype) * h
-    dyn0, node_sig = _node(sc, safe, s.dyn, s.diverged)
+    t = k.astype(s.z.dtype) * h
+    y0, node_sig = _node(prep, s)
     buf, locs = _read_stages(sc, s.buf, k, t, node_sig, buffer_vjp)
-    advance = functools.partial(_advance, sc, a, (v_limit, v_soft))
+    advance = _advance
     if buffer_vjp if remat is None else remat:
         # the buffer is out of this function: checkpointing it per step keeps only its small
         # inputs as residuals and recomputes the RK stages in the backward pass
         advance = jax.checkpoint(advance)  # type: ignore[assignment]
     noise = measurement_noise(sc, k)
-    return advance(t, dyn0, node_sig, locs, noise, s.replace(buf=None)).replace(buf=buf)
+    return advance(prep, t, y0, node_sig, locs, noise, s.replace(buf=None)).replace(buf=buf)
 
 
 def _advance(
-    sc: Scenario, a: Array, limits: tuple[Array, Array], t: Array, dyn0: Dyn, node_sig: Array,
-    locs: list[tuple[Array, Array, Array]], noise: Array | None, s: SimState,
+    prep: Prepared, t: Array, y0: Array, node_sig: Array, locs: list[tuple[Array, Array, Array]],
+    noise: Array | None, s: SimState,
 ) -> SimState:
     """The RK4 stages, ĉ projection, cost integrals and divergence check of :func:`step`, given
-    the delayed reads (``s.buf`` is not used); ``limits`` = (v_limit, v_soft)."""
+    the packed start state ``y0`` and the delayed reads (``s.buf`` is not used)."""
+    sc = prep.sc
     cfg = sc.config
-    v_limit, v_soft = limits
+    lay = s.layout
     h = cfg.dt
-    k = s.k
     l0, lh, l1 = locs
-    deriv = functools.partial(_derivative, sc, a, noise)
-    k1, (v_k, _, u_k) = deriv(t, l0, node_sig, dyn0, s.u, s.v_prev)
-    k2, _ = deriv(t + 0.5 * h, lh, node_sig, _axpy(0.5 * h, k1, dyn0), u_k, v_k)
-    k3, _ = deriv(t + 0.5 * h, lh, node_sig, _axpy(0.5 * h, k2, dyn0), u_k, v_k)
-    k4, _ = deriv(t + h, l1, node_sig, _axpy(h, k3, dyn0), u_k, v_k)
-    new = jax.tree.map(
-        lambda y0, a1, a2, a3, a4: y0 + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4), dyn0, k1, k2, k3, k4
-    )
-    new = new.replace(ctrl=sc.controller.project(sc, new.ctrl))  # e.g. the ĉ projection (S-8)
+    nb = s.diverged.ndim
+    deriv = functools.partial(_derivative, prep, noise)
+    dyn0 = lay.unpack(y0)
+
+    def f(y: Array, *args: Any) -> tuple[Array, Any]:  # the packed derivative
+        d, out = deriv(*args[:3], lay.unpack(y), *args[3:])
+        return lay.pack(d, nb), out
+
+    k1, (v_k, _, u_k) = f(y0, t, l0, node_sig, s.u, s.v_prev)
+    k2, _ = f(y0 + (0.5 * h) * k1, t + 0.5 * h, lh, node_sig, u_k, v_k)
+    k3, _ = f(y0 + (0.5 * h) * k2, t + 0.5 * h, lh, node_sig, u_k, v_k)
+    k4, _ = f(y0 + h * k3, t + h, l1, node_sig, u_k, v_k)
+    new = y0 + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)  # one vectorised loop over the packed rows
+    dyn = lay.unpack(new)
+    ctrl = sc.controller.project(sc, dyn.ctrl)  # e.g. the ĉ projection (S-8)
+    new = lay.pack(dyn.replace(ctrl=ctrl), nb)
     # cost integrals at node k (left-point rule)
     z1 = dyn0.x[0] - sc.reference.value(t)  # true tracking error (the controller sees y + noise)
     late = t >= cfg.transient_time
     dv = v_k - s.v_prev
     acc = s.acc
-    excess = jnp.maximum(jnp.abs(v_k) - v_limit, 0.0)
+    av = jnp.abs(v_k)
+    excess = jnp.maximum(av - prep.limits.v_limit, 0.0)
     acc_new = Integrals(
         iz1=acc.iz1 + h * z1 * z1,
         iz1_late=acc.iz1_late + jnp.where(late, h * z1 * z1, 0.0),
         iv2=acc.iv2 + h * v_k * v_k,
         idv2=acc.idv2 + dv * dv / h,
         ipen=acc.ipen + h * excess * excess,
-        lse_v=jnp.logaddexp(acc.lse_v, jnp.abs(v_k) / v_soft),
+        lse_v=jnp.logaddexp(acc.lse_v, av / prep.limits.v_soft),
         max_z1_late=jnp.where(late, jnp.maximum(acc.max_z1_late, jnp.abs(z1)), acc.max_z1_late),
-        max_v=jnp.maximum(acc.max_v, jnp.abs(v_k)),
-        max_v_late=jnp.where(late, jnp.maximum(acc.max_v_late, jnp.abs(v_k)), acc.max_v_late),
+        max_v=jnp.maximum(acc.max_v, av),
+        max_v_late=jnp.where(late, jnp.maximum(acc.max_v_late, av), acc.max_v_late),
     )
     bound = cfg.divergence_bound
-    nb = s.diverged.ndim
     bad = (
-        ~_all_finite(new, nb)
+        ~_ops.all0(jnp.isfinite(new))
         | ~jnp.isfinite(v_k)
-        | (_max_abs(new, nb) > bound)
-        | (jnp.abs(v_k) > bound)
-        | sc.controller.invalid(new.ctrl)
+        | (_ops.max0(jnp.abs(new)) > bound)
+        | (av > bound)
+        | sc.controller.invalid(ctrl)
     )
     now = bad & ~s.diverged
     frozen = s.diverged | bad
-    keep = functools.partial(jnp.where, frozen)
-    return SimState(
-        k=k + 1,
-        dyn=jax.tree.map(keep, s.dyn, new),
-        u=keep(s.u, u_k),
-        v_prev=keep(s.v_prev, v_k),
-        buf=None,
-        acc=jax.tree.map(keep, acc, acc_new),
-        diverged=frozen,
-        t_diverged=jnp.where(now, t + h, s.t_diverged),
-    )
+    t_div = jnp.where(now, t + h, s.t_diverged)
+    z_new = jnp.concatenate([new, jnp.stack([u_k, v_k, *jax.tree.leaves(acc_new), t_div])])
+    # a diverged loop keeps its last values (every row but t_diverged, the last)
+    keep = jnp.arange(lay.rows).reshape((-1,) + (1,) * nb) < lay.rows - 1
+    return s.replace(k=s.k + 1, z=jnp.where(keep & frozen, s.z, z_new), diverged=frozen)
 
 
 def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Array]:
@@ -479,11 +555,8 @@ def _run(
         raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(ALL_RECORD_FIELDS)}")
     have = set(LOOP_FIELDS) | set(sc.controller.record_fields)
     fields = tuple(f for f in record or () if f in have)  # the others stay None
-    s0 = init_state(sc)
-    safe = s0.dyn
-    v_limit = jnp.asarray(v_limit, sc.x0.dtype)
-    v_soft = jnp.asarray(v_soft, sc.x0.dtype)
-    body = functools.partial(step, sc, a, safe, v_limit, buffer_vjp=checkpoint, v_soft=v_soft)
+    prep, s0 = prepare(sc, v_limit, v_soft, a)
+    body = functools.partial(step, prep, buffer_vjp=bool(checkpoint))
 
     def inner(s: SimState, _: None) -> tuple[SimState, None]:
         return body(s), None
@@ -496,7 +569,7 @@ def _run(
         if checkpoint == "nested":
             s_final = _nested_scan(body, s0, cfg.steps, levels)
         else:
-            s_final = _tape_scan(sc, a, (v_limit, v_soft), chunk)
+            s_final = _tape_scan(sc, a, prep.limits, chunk)
         return Result(diverged=s_final.diverged, t_diverged=s_final.t_diverged, integrals=s_final.acc)
     if checkpoint:
         interval = jax.checkpoint(interval)  # type: ignore[assignment]
@@ -538,16 +611,6 @@ def _buffer_at(buf0: Array, tape: Array, k0: Array) -> Array:
     return jnp.where(have, vals, buf0)
 
 
-def _float_part(s: SimState) -> tuple:
-    """The differentiable fields of a carry (everything but k, diverged and buf)."""
-    return (s.dyn, s.u, s.v_prev, s.acc, s.t_diverged)
-
-
-def _with_float(fp: tuple, k: Array, diverged: Array, buf: Array | None) -> SimState:
-    dyn, u, v_prev, acc, t_div = fp
-    return SimState(k=k, dyn=dyn, u=u, v_prev=v_prev, buf=buf, acc=acc, diverged=diverged, t_diverged=t_div)
-
-
 def _segment_length(steps: int, chunk: int) -> int:
     """``chunk`` (clipped to [1, steps]), lowered to a divisor of ``steps`` if one lies in
     [chunk/2, chunk]: without a shorter tail segment the step is compiled into fewer loops."""
@@ -558,7 +621,7 @@ def _segment_length(steps: int, chunk: int) -> int:
     return chunk
 
 
-def _tape_scan(sc: Scenario, a: Array, limits: tuple[Array, Array], chunk: int) -> SimState:
+def _tape_scan(sc: Scenario, a: Array, limits: EffortLimits, chunk: int) -> SimState:
     """The carry (``buf=None``) after ``config.steps`` steps, with a reverse-mode rule that
     needs no buffer-sized checkpoints.
 
@@ -581,10 +644,10 @@ def _tape_scan(sc: Scenario, a: Array, limits: tuple[Array, Array], chunk: int) 
         if not jnp.issubdtype(jnp.result_type(leaf), jnp.inexact):
             raise ValueError(f"tape reverse mode needs a floating-point scenario (got a {jnp.result_type(leaf)} leaf)")
 
-    def parts(p_: tuple, grad: bool) -> tuple[Scenario, SimState, Any]:
-        sc_, a_, (vl, vs) = p_
-        s0 = init_state(sc_)
-        return sc_, s0, functools.partial(step, sc_, a_, s0.dyn, vl, v_soft=vs, buffer_vjp=grad, remat=False)
+    def parts(p_: tuple, grad: bool) -> tuple[Prepared, SimState, Any]:
+        sc_, a_, lim = p_
+        prep, s0 = prepare(sc_, lim.v_limit, lim.v_soft, a_)
+        return prep, s0, functools.partial(step, prep, buffer_vjp=grad, remat=False)
 
     def scan_n(body: Any, s: SimState, n: int) -> SimState:
         return jax.lax.scan(lambda c, _: (body(c), None), s, None, length=n)[0]
@@ -595,10 +658,10 @@ def _tape_scan(sc: Scenario, a: Array, limits: tuple[Array, Array], chunk: int) 
         return scan_n(body, s0, steps).replace(buf=None)
 
     def run_fwd(p_: tuple) -> tuple[SimState, tuple]:
-        sc_, s0, body = parts(p_, False)
+        prep, s0, body = parts(p_, False)
 
         def one(s: SimState, _: None) -> tuple[SimState, Array]:
-            return body(s), _node(sc_, s0.dyn, s.dyn, s.diverged)[1]
+            return body(s), _node(prep, s)[1]
 
         def block(s: SimState, _: None) -> tuple[SimState, tuple[SimState, Array]]:
             s_next, sig = jax.lax.scan(one, s, None, length=chunk)
@@ -615,17 +678,17 @@ def _tape_scan(sc: Scenario, a: Array, limits: tuple[Array, Array], chunk: int) 
         buf0 = init_state(p_[0]).buf
 
         def pull(n: int, start: SimState, k0: Array, cts: tuple) -> tuple:
-            def seg(q: tuple, fp: tuple, buf: Array) -> tuple[tuple, Array]:
+            def seg(q: tuple, z: Array, buf: Array) -> tuple[Array, Array]:
                 _, _, body = parts(q, True)
-                s = scan_n(body, _with_float(fp, start.k, start.diverged, buf), n)
-                return _float_part(s), s.buf
+                s = scan_n(body, start.replace(z=z, buf=buf), n)
+                return s.z, s.buf
 
-            _, vjp = jax.vjp(seg, p_, _float_part(start), _buffer_at(buf0, tape, k0))
+            _, vjp = jax.vjp(seg, p_, start.z, _buffer_at(buf0, tape, k0))
             return vjp(cts)
 
         add = functools.partial(jax.tree.map, jnp.add)
         d_p = jax.tree.map(jnp.zeros_like, p_)
-        cts = (_float_part(ct), jnp.zeros_like(buf0))
+        cts = (ct.z, jnp.zeros_like(buf0))
         if rem:
             d, *cts = pull(rem, tail, jnp.asarray(n_full * chunk), cts)
             d_p = add(d_p, d)
@@ -638,9 +701,9 @@ def _tape_scan(sc: Scenario, a: Array, limits: tuple[Array, Array], chunk: int) 
 
         (d_p, cts), _ = jax.lax.scan(back, (d_p, tuple(cts)), (jnp.arange(n_full), starts), reverse=True)
 
-        def first(q: tuple) -> tuple[tuple, Array]:
+        def first(q: tuple) -> tuple[Array, Array]:
             s0 = init_state(q[0])
-            return _float_part(s0), s0.buf
+            return s0.z, s0.buf
 
         _, vjp0 = jax.vjp(first, p_)
         (d0,) = vjp0(tuple(cts))
@@ -672,7 +735,6 @@ def simulate_batch_jvp(
     cfg = sc.config
     h = cfg.dt
     dtype = sc.x0.dtype
-    limits = (jnp.asarray(v_limit, dtype), jnp.asarray(v_soft, dtype))
 
     def last(g: Any) -> Any:
         return jax.tree.map(lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1), g)
@@ -687,43 +749,49 @@ def simulate_batch_jvp(
         return jax.vmap(lambda *ts: jax.jvp(f, primals, ts), out_axes=(None, 0))(*tangents)
 
     def setup(g: Any) -> tuple:
-        s0 = init_state(sc.replace(gains=last(g)))
-        # aux: k, flags and the buffer (the history does not depend on the gains)
-        return (last(g), jax.vmap(sc.controller.prepare)(g), s0.dyn, (s0.dyn, s0.u, s0.v_prev, s0.acc)), s0
+        prep, s0 = prepare(sc.replace(gains=last(g)), v_limit, v_soft, jax.vmap(sc.controller.prepare)(g))
+        # aux: the rest of the prepared constants, k, flags and the buffer (the history does not
+        # depend on the gains)
+        return (prep.sc.gains, prep.a, prep.safe, s0.z), (prep, s0)
 
-    (gl, a, safe, fl), (dgl, da, dsafe, dfl), s0 = along(setup, (batch.gains,), (dgains,), has_aux=True)
+    def prepared(g: Any, a: Any, safe: Array) -> Prepared:
+        return prep0.replace(sc=sc.replace(gains=g), a=a, safe=safe)
+
+    (gl, a, safe, z), (dgl, da, dsafe, dz), (prep0, s0) = along(setup, (batch.gains,), (dgains,), has_aux=True)
+    prep, dprep = (gl, a, safe), (dgl, da, dsafe)
     n_dir = jax.tree.leaves(dgains)[0].shape[0]
     aug = jnp.concatenate([s0.buf[None], jnp.zeros((n_dir,) + s0.buf.shape, dtype)])
     length = s0.buf.shape[1]
 
     def body(carry: tuple, _: None) -> tuple:
-        (k, diverged, t_div), fl, dfl, aug = carry
+        (k, diverged), z, dz, aug = carry
         t = k.astype(dtype) * h
+        st = s0.replace(k=k, z=z, diverged=diverged, buf=None)
 
-        def pre(safe_: Dyn, fl_: tuple) -> tuple[Dyn, Array]:
-            return _node(sc, safe_, fl_[0], diverged)
+        def pre(prep_: tuple, z_: Array) -> tuple[Array, Array]:
+            return _node(prepared(*prep_), st.replace(z=z_))
 
-        (dyn0, node), (ddyn0, dnode) = along(pre, (safe, fl), (dsafe, dfl))
+        (y0, node), (dy0, dnode) = along(pre, (prep, z), (dprep, dz))
         locs, j, w = _stage_positions(sc, k, t, length)
         # value and tangents of the buffered signals in one buffer: write node k, then read
         aug, past = jax.vmap(delay.write_gather_ad, in_axes=(0, None, 0, None, None))(
             aug, k, jnp.concatenate([node[None], dnode]), j, w)
         noise = measurement_noise(sc, k)
 
-        def post(gl_: Any, a_: Array, dyn0_: Dyn, node_: Array, past_: Array, fl_: tuple) -> tuple:
-            st = SimState(k=k, dyn=fl_[0], u=fl_[1], v_prev=fl_[2], buf=None, acc=fl_[3], diverged=diverged,
-                          t_diverged=t_div)
+        def post(prep_: tuple, y0_: Array, node_: Array, past_: Array, z_: Array) -> tuple:
             lc = [(lc_[0], lc_[1], past_[i]) for i, lc_ in enumerate(locs)]
-            new = _advance(sc.replace(gains=gl_), a_, limits, t, dyn0_, node_, lc, noise, st)
-            return (new.dyn, new.u, new.v_prev, new.acc), (new.k, new.diverged, new.t_diverged)
+            new = _advance(prepared(*prep_), t, y0_, node_, lc, noise, st.replace(z=z_))
+            return new.z, (new.k, new.diverged)
 
-        fl, dfl, flags = along(post, (gl, a, dyn0, node, past[0], fl), (dgl, da, ddyn0, dnode, past[1:], dfl),
-                               has_aux=True)
-        return (flags, fl, dfl, aug), None
+        z, dz, flags = along(post, (prep, y0, node, past[0], z), (dprep, dy0, dnode, past[1:], dz), has_aux=True)
+        return (flags, z, dz, aug), None
 
-    carry = ((s0.k, s0.diverged, s0.t_diverged), fl, dfl, aug)
-    ((_, diverged, t_div), fl, dfl, _), _ = jax.lax.scan(body, carry, None, length=cfg.steps)
-    return Result(diverged=diverged, t_diverged=t_div, integrals=fl[3]), dfl[3]
+    carry = ((s0.k, s0.diverged), z, dz, aug)
+    ((_, diverged), z, dz, _), _ = jax.lax.scan(body, carry, None, length=cfg.steps)
+    end = s0.replace(z=z)
+    acc = s0.layout.n_dyn + 2
+    d_acc = Integrals(*(dz[:, acc + i] for i in range(len(INTEGRAL_FIELDS))))
+    return Result(diverged=diverged, t_diverged=end.t_diverged, integrals=end.acc), d_acc
 
 
 # ----------------------------------------------------------------------------------------------

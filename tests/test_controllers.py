@@ -104,9 +104,8 @@ def test_backstepping_alpha_dot_is_the_time_derivative_when_the_observer_is_exac
         dt = 1e-4
         sc = presets.yue2017(controller="backstepping", dt=dt, t_final=0.2, record_dt=dt)
         sc = scenario.as_float(sc)
-        st = sim.init_state(sc)
-        a = sc.controller.prepare(sc.gains)
-        step = jax.jit(lambda s: sim.step(sc, a, st.dyn, jnp.asarray(25.0), s))
+        prep, st = sim.prepare(sc)
+        step = jax.jit(lambda s: sim.step(prep, s))
         states = [st]
         for _ in range(1200):
             states.append(step(states[-1]))

@@ -434,14 +434,10 @@ def _advance(
         max_v_late=jnp.where(late, jnp.maximum(acc.max_v_late, av), acc.max_v_late),
     )
     bound = cfg.divergence_bound
-    bad = (
-        ~_ops.all0(jnp.isfinite(new))
-        | ~jnp.isfinite(v_k)
-        | (_ops.max0(jnp.abs(new)) > bound)
-        | (av > bound)
-        | sc.controller.invalid(ctrl)
-    )
+    # ~(m <= bound) is also True for inf and NaN (a NaN propagates through the max)
+    bad = ~(jnp.maximum(_ops.max0(jnp.abs(new)), av) <= bound) | sc.controller.invalid(ctrl)
     now = bad & ~s.diverged
+    # computed once per loop: without the barrier XLA copies the whole test into the freeze of every row
     frozen = s.diverged | bad
     t_div = jnp.where(now, t + h, s.t_diverged)
     z_new = jnp.concatenate([new, jnp.stack([u_k, v_k, *jax.tree.leaves(acc_new), t_div])])
@@ -825,9 +821,28 @@ def _simulate_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array, v_soft:
     return simulate(sc, record, v_limit, v_soft=v_soft)
 
 
-@functools.partial(jax.jit, static_argnames=("record",))
-def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array, v_soft: Array) -> Result:
-    return simulate_batch(sc, record, v_limit, v_soft=v_soft)
+@functools.partial(jax.jit, static_argnames=("record", "tile"))
+def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array, v_soft: Array, tile: int | None) -> Result:
+    return map_tiles(lambda b: simulate_batch(b, record, v_limit, v_soft=v_soft), sc, tile)
+
+
+def map_tiles(fn: Any, batch: Scenario, tile: int | None) -> Any:
+    """``fn(batch)`` for a stacked batch (leading axis B; every output leaf with leading axis B),
+    computed in sequential tiles of ``tile`` loops by ``lax.map`` (the last tile padded with
+    copies of loop 0, which are then dropped).  Loops are independent, so the numbers are those
+    of one call; what changes is the working set of a step (its intermediates stay in cache) and
+    the peak memory (one tile's ring buffer).  ``tile=None`` or ``>= B``: one call."""
+    nb = batch.x0.shape[0]
+    if tile is None or tile >= nb:
+        return fn(batch)
+    n = -(-nb // tile)
+    pad = n * tile - nb
+    tiles = jax.tree.map(
+        lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]).reshape((n, tile) + x.shape[1:]),
+        batch,
+    )
+    out = jax.lax.map(fn, tiles)
+    return jax.tree.map(lambda x: x.reshape((n * tile,) + x.shape[2:])[:nb], out)
 
 
 def rollout(
@@ -855,12 +870,17 @@ def rollout_batch(
     record: Sequence[str] = RECORD_FIELDS,
     v_limit: float = 25.0,
     v_soft: float = 0.5,
+    tile: int | None = None,
 ) -> Result:
-    """Validate once and run a stacked batch (:func:`jaxdsc.stack`) in one vmapped, jitted scan.
+    """Validate once and run a stacked batch (:func:`jaxdsc.stack`) in one jitted batch-last scan.
 
     Every Result field gains the leading batch axis.  New values of the same shapes reuse the
-    compiled program.
+    compiled program.  ``tile``: loops simulated together (:func:`map_tiles`; the same numbers
+    for any tile; None, the default: all B at once, which keeps the time per loop-step flat in B up to
+    B = 16384 at least, see benchmarks/RESULTS.md "kernels"); a tile bounds the peak memory to one tile's.
     """
+    if tile is not None and (isinstance(tile, bool) or not isinstance(tile, int) or tile < 1):
+        raise ValueError(f"tile must be a positive int or None (got {tile!r})")
     batch = _prepare(batch, dt, t_final, batched=True)
     dtype = batch.x0.dtype
-    return _simulate_batch_jit(batch, tuple(record), jnp.asarray(v_limit, dtype), jnp.asarray(v_soft, dtype))
+    return _simulate_batch_jit(batch, tuple(record), jnp.asarray(v_limit, dtype), jnp.asarray(v_soft, dtype), tile)

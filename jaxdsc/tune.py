@@ -428,7 +428,7 @@ def batch_value_and_grad(
         return j, aux, grad
 
     def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array], dict[str, Array]]:
-        j, aux, grad = _micro_batched(functools.partial(per_sample, u, w=w), batch, micro_batch)
+        j, aux, grad = sim.map_tiles(functools.partial(per_sample, u, w=w), batch, micro_batch)
         bad = aux["diverged"]
         grad = jax.tree.map(
             lambda gr: jnp.where(
@@ -446,23 +446,6 @@ def batch_value_and_grad(
         return jnp.mean(j), jax.tree.map(lambda gr: jnp.mean(gr, axis=0), grad), dict(aux, cost=j)
 
     return jax.jit(f)
-
-
-def _micro_batched(fn: Callable[[Scenario], Any], batch: Scenario, micro_batch: int | None) -> Any:
-    """``fn(batch)`` (outputs with leading axis B) computed in sequential slices of ``micro_batch``
-    samples by ``lax.map`` (the last slice padded with copies of sample 0, then dropped)."""
-    nb = batch.x0.shape[0]
-    if micro_batch is None or micro_batch >= nb:
-        return fn(batch)
-    n_chunks = -(-nb // micro_batch)
-    pad = n_chunks * micro_batch - nb
-    chunks = jax.tree.map(
-        lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]).reshape(
-            (n_chunks, micro_batch) + x.shape[1:]),
-        batch,
-    )
-    out = jax.lax.map(fn, chunks)
-    return jax.tree.map(lambda x: x.reshape((n_chunks * micro_batch,) + x.shape[2:])[:nb], out)
 
 
 @functools.lru_cache(maxsize=32)

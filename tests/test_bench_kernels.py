@@ -38,8 +38,12 @@ def test_bench_scripts_run_tiny_on_cpu(tmp_path):
     import bench_gpu
     import bench_kernels
 
-    rows = bench_kernels.measure([4], 0.02, 1)
+    import jaxdsc
+
+    (rows,) = bench_kernels.measure([jaxdsc], [4], 0.02, 1, 1)
     assert rows[0]["kernels"] > 10 and rows[0]["flops"] > 0 and rows[0]["ns_per_loop_step"] > 0
+    # beside a git revision, in one process (the revision imported under another name)
+    assert bench_kernels.main(["--b", "4", "--horizon", "0.02", "--reps", "1", "--rounds", "1", "--rev", "HEAD"]) == 0
     assert bench_gpu.main(["--n", "4,8", "--t-final", "0.05", "--chunk", "4", "--grad-b", "2", "--grad-t", "0.02",
                            "--probe", "0.02", "--kernels-b", "4", "--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "bench_gpu.json").read_text())

@@ -104,6 +104,26 @@ def test_batch_reuses_compiled_program():
     b2 = jaxdsc.stack([base.replace(x0=jnp.array([0.01, 0.0])), base.replace(x0=jnp.array([0.0, 0.02]))])
     jaxdsc.rollout_batch(b2)
     assert sim._simulate_batch_jit._cache_size() == n0
+    # new gains and new plant values (delays included) are new inputs, not a new program
+    g = base.gains.replace(lam=2 * base.gains.lam, gamma=0.5 * base.gains.gamma)
+    coeffs = dict(base.params.coeffs, a_h1=jnp.asarray(1.5), d11_off=jnp.asarray(0.9))
+    b3 = jaxdsc.stack([base.replace(gains=g), base.replace(params=base.params.replace(coeffs=coeffs))])
+    jaxdsc.rollout_batch(b3)
+    assert sim._simulate_batch_jit._cache_size() == n0
+
+
+def test_tiles_give_the_same_numbers():
+    """rollout_batch in tiles (lax.map over slices of the batch, the last one padded) equals one
+    scan over the whole batch, bit for bit; a bad tile is refused before tracing."""
+    base = jaxdsc.presets.yue2017(t_final=0.05)
+    batch = jaxdsc.stack([base.replace(x0=jnp.array([0.002 * i, 0.0])) for i in range(5)])
+    whole = jaxdsc.rollout_batch(batch, record=("y", "v"))
+    tiled = jaxdsc.rollout_batch(batch, record=("y", "v"), tile=2)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(tiled), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for bad in (0, -3, 1.5, True):
+        with pytest.raises(ValueError, match="tile"):
+            jaxdsc.rollout_batch(batch, tile=bad)
 
 
 def test_third_order_plant_tracks():

@@ -33,13 +33,6 @@ def max0(x: Array) -> Array:
     return functools.reduce(jnp.maximum, [x[i] for i in range(x.shape[0])])
 
 
-def all0(x: Array) -> Array:
-    """Logical and over axis 0."""
-    if x.shape[0] > _UNROLL_MAX:
-        return jnp.all(x, axis=0)
-    return functools.reduce(jnp.logical_and, [x[i] for i in range(x.shape[0])])
-
-
 def softmax0(x: Array, shift: Array | None = None) -> Array:
     """Softmax over axis 0, shifted by ``shift`` (default: the max over axis 0, like
     ``jax.nn.softmax``; any shift with ``x - shift`` bounded above keeps it finite and exact).

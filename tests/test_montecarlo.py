@@ -475,25 +475,18 @@ def test_cli_sigint_exits_130_with_the_resume_hint(tmp_path):
     cmd = [sys.executable, str(ROOT / "tuning" / "monte_carlo.py"), "--n", "3000", "--chunk", "1", "--t-final",
            str(T_FINAL), "--dt", str(DT), "--envelope-dt", "0.01", "--keep-worst", "0", "--keep-random", "0",
            "--cpu-devices", "1", "-q", "--out", str(out)]
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    # a user's terminal delivers SIGINT; a shell's background job (e.g. `bash .ci/run &`) ignores it, and
+    # a Python started with SIGINT ignored keeps ignoring it: give the child the default disposition
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 300
         while not (out / "checkpoint.npz").exists():
             assert proc.poll() is None, proc.stderr.read()
             assert time.monotonic() < deadline, "no checkpoint within 300 s"
             time.sleep(0.05)
-        # resend while it runs: one CI run (2 xdist workers, loaded machine) saw a single SIGINT
-        # sent right after the first checkpoint have no effect (exit 0, nothing on stderr); cause
-        # not found, the test alone passes every time
-        for _ in range(20):
-            proc.send_signal(signal.SIGINT)
-            try:
-                _, err = proc.communicate(timeout=6)
-                break
-            except subprocess.TimeoutExpired:
-                continue
-        else:
-            _, err = proc.communicate(timeout=120)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
     finally:
         proc.kill()
     assert proc.returncode == 130, err

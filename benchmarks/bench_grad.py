@@ -17,7 +17,7 @@ predictions (no run) for the configurations given there.
 
 The last one times forward mode at B = 1024 as four parts of 256 samples, each in its own process (about 30 min
 each on 2 cores): forward mode couples no samples, so the parts are the batch (the same work as
-``tune.batch_value_and_grad(space, "forward", micro_batch=256)``), the row's wall time is their sum, and rerunning
+``tune.batch_value_and_grad(space, jaxdsc.Forward(), micro_batch=256)``), the row's wall time is their sum, and rerunning
 the command after an interruption runs only the parts not yet in ``grad_runs.jsonl`` for this CPU model.
 
 Timings are one run after compilation (the long ones take minutes; short ones: best of 2).
@@ -69,9 +69,11 @@ def child(what: str, b: int, horizon: float, mb: int | None, levels: int, run: b
     elif what == "jacfwd":
         raise SystemExit("'jacfwd' rows are the superseded batch-first forward mode; time 'jvp'")
     else:  # 'reverse' or 'jvp'
-        mode = "forward" if what == "jvp" else "reverse"
-        fn = tune.batch_value_and_grad(space, mode, micro_batch=mb if mode == "reverse" else None, levels=levels,
-                                       scheme=scheme, chunk=chunk)
+        if what == "jvp":
+            fn = tune.batch_value_and_grad(space, jaxdsc.Forward())
+        else:
+            adj = jaxdsc.Tape(chunk=chunk) if scheme == "tape" else jaxdsc.Nested(levels=levels)
+            fn = tune.batch_value_and_grad(space, adj, micro_batch=mb)
     t0 = time.perf_counter()
     comp = fn.lower(u, batch, w).compile()
     t_compile = time.perf_counter() - t0

@@ -39,7 +39,7 @@ def evaluate_designs(sc: jaxdsc.Scenario, designs: dict[str, jaxdsc.Gains], n: i
     def evaluate(batch: jaxdsc.Scenario, g: jaxdsc.Gains) -> tuple:
         # one batch-last scan (same numbers as vmapping tune.tracking_cost)
         gb = scenario.broadcast(g, batch.x0.shape[0])
-        return tune.batch_tracking_cost(batch, gb, w, checkpoint=False)
+        return tune.batch_tracking_cost(batch, gb, w, jaxdsc.Direct())
 
     res = {}
     for name, g in designs.items():

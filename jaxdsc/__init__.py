@@ -5,6 +5,7 @@ DOI 10.1177/1729881417733886, as a pure, jitted, vmappable ``lax.scan``.
 """
 
 from . import (
+    adjoint,
     backstepping,
     controller,
     controllers,
@@ -20,6 +21,7 @@ from . import (
     scenario,
     sim,
 )
+from .adjoint import Direct, Forward, Nested, Tape
 from .controller import ControllerState, Gains
 from .fuzzy import FuzzyRules
 from .hysteresis import Backlash
@@ -27,13 +29,14 @@ from .pid import PIDGains
 from .plants import Plant, PlantParams
 from .reference import SumOfSines
 from .scenario import ControllerInit, Scenario, SimConfig, stack, validate
-from .sim import Result, rollout, rollout_batch, simulate, step
+from .sim import EffortLimits, Result, rollout, rollout_batch, simulate, step
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Backlash", "ControllerInit", "ControllerState", "FuzzyRules", "Gains", "PIDGains", "Plant", "PlantParams",
-    "Result", "Scenario", "SimConfig", "SumOfSines", "backstepping", "controller", "controllers", "delay", "fuzzy",
+    "Backlash", "ControllerInit", "ControllerState", "Direct", "EffortLimits", "Forward", "FuzzyRules", "Gains",
+    "Nested", "PIDGains", "Plant", "PlantParams", "Result", "Scenario", "SimConfig", "SumOfSines", "Tape", "adjoint",
+    "backstepping", "controller", "controllers", "delay", "fuzzy",
     "hysteresis", "observer", "openloop", "pid", "plants", "presets", "reference", "rollout", "rollout_batch",
     "scenario", "sim",
     "simulate", "stack", "step", "validate",

@@ -8,6 +8,8 @@ fuses with its neighbours into one loop (fewer, larger fusions run faster on XLA
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -54,3 +56,22 @@ def flatten_lead(x: Array, nb: int) -> Array:
     """Reshape so that all non-batch (leading) axes form one axis: (*lead, *batch) -> (L, *batch)."""
     batch = x.shape[x.ndim - nb :] if nb else ()
     return jnp.reshape(x, (-1,) + batch)
+
+
+def rk4(f: Callable[[Any, float, Any], tuple[Any, Any]], y0: Any, h: float) -> tuple[Any, Any]:
+    """One classical RK4 step (fixed step ``h``) of dy/dt = f, for a pytree ``y0``.
+
+    ``f(y, c, first) -> (dy/dt, out)`` is evaluated at the four stages; ``c`` is the stage's
+    fraction of the step (0, 1/2, 1/2, 1: stage time t_k + c h) and ``first`` the ``out`` of the
+    first stage (None there), for quantities frozen over the step.  Returns (y at t_k + h, the
+    first stage's ``out``).  The one RK4 core of the closed and the open loop.
+    """
+    def axpy(a: float, k: Any) -> Any:
+        return jax.tree.map(lambda y, d: y + a * d, y0, k)
+
+    k1, out = f(y0, 0.0, None)
+    k2, _ = f(axpy(0.5 * h, k1), 0.5, out)
+    k3, _ = f(axpy(0.5 * h, k2), 0.5, out)
+    k4, _ = f(axpy(h, k3), 1.0, out)
+    new = jax.tree.map(lambda y, a, b, c, d: y + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d), y0, k1, k2, k3, k4)
+    return new, out

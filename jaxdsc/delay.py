@@ -160,6 +160,18 @@ def _write_gather_bwd(res, cts):  # type: ignore[no-untyped-def]
 write_gather.defvjp(_write_gather_fwd, _write_gather_bwd)
 
 
+def buffer_at(buf0: Array, tape: Array, k0: Array) -> Array:
+    """The ring buffer at the start of step ``k0`` (before its write), rebuilt from the initial
+    buffer ``buf0`` (S, L, *batch) and the tape (T, S, *batch) of the node samples that steps
+    0 .. T-1 wrote: column c holds the latest node n < k0 with n = c (mod L), or its initial
+    value when no step has written it yet."""
+    length = buf0.shape[1]
+    n = k0 - 1 - jnp.remainder(k0 - 1 - jnp.arange(length), length)  # (L,)
+    vals = jnp.moveaxis(jnp.take(tape, jnp.maximum(n, 0), axis=0), 0, 1)  # (S, L, *batch)
+    have = (n >= 0).reshape((1, length) + (1,) * (buf0.ndim - 2))
+    return jnp.where(have, vals, buf0)
+
+
 def detach_first(buf: Array) -> Array:
     """Stop the gradient through column 0 of an initial buffer (node 0, overwritten by step 0's
     write; see :func:`write_gather`).  Values unchanged."""

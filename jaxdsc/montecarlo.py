@@ -20,9 +20,11 @@ Reproducibility contract
   replicated; no collectives).  Each device's share has the width of an unsharded chunk, so the
   numbers are bit-identical to the unsharded run with the same ``chunk`` (splitting one chunk
   over the devices would not be: XLA's CPU code for a vmapped batch depends on its width).
-* The accumulated state after each chunk is a flat dict of NumPy arrays (``on_chunk``) that
-  can be saved (``np.savez``) and handed back as ``state=`` to resume; a resumed study ends
-  with exactly the arrays of an uninterrupted one.
+* :func:`run` is an accumulator over chunks: :func:`init`, then :func:`merge` of each
+  compiled call's :class:`Outputs` into a new :class:`StudyState` (NumPy arrays), and
+  :func:`to_study` at the end.  The state after each call goes to ``on_chunk``; :func:`save`
+  writes it (.npz, atomically), :func:`load` reads it back, and ``run(..., state=...)`` resumes
+  from it.  A resumed study ends with exactly the arrays of an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -33,15 +35,18 @@ import hashlib
 import itertools
 import json
 import math
+import os
 import zlib
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import sim, stats
+from ._io import atomic_savez
 from .controller import Gains
 from .scenario import Scenario, as_float, validate, violations
 
@@ -50,7 +55,7 @@ _wilson = stats.wilson  # the earlier name
 
 METRICS = ("rms_z1", "rms_z1_late", "max_z1_late", "max_v", "int_v2", "diverged", "t_diverged")
 SUMMARY_METRICS = ("rms_z1", "rms_z1_late", "max_z1_late", "max_v", "int_v2")
-STATE_VERSION = 1
+STATE_VERSION = 2  # layout of StudyState and of its .npz (the 'format' entry); hashed into study_key
 
 
 @dataclasses.dataclass(frozen=True)
@@ -435,9 +440,10 @@ class Study:
     kept:    {label: {'worst': [(score, sample id, {field: (R,) record})...] (worst first; score
              = rms_z1_late, inf if diverged), 'random': [(sample id, {field: record})...]}}.
     params:  {path: (n,) + leaf shape} sampled values (``return_params=True``), else None.
-    records: {label: {field: (n, R)}} records of every sample (``record_all``), else {}.
+    records: {label: {field: (n, R)}} records of every sample (``record_all``; read-only, shared with
+             ``state``), else {}.
     t:       (R,) record times when anything was recorded, else None.
-    state:   the final accumulated state (the dict handed to ``on_chunk``).
+    state:   the final :class:`StudyState` (what ``on_chunk`` was handed last).
     """
 
     labels: list[str]
@@ -450,7 +456,7 @@ class Study:
     params: dict[str, np.ndarray] | None = None
     records: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
     t: np.ndarray | None = None
-    state: dict[str, np.ndarray] | None = None
+    state: StudyState | None = None
 
 
 def _simulate_chunk(batch: Scenario, gains: Gains, record: tuple[str, ...]) -> tuple[dict[str, Array], dict]:
@@ -558,6 +564,313 @@ def _differences(saved: str, now: str, settings: Mapping) -> list[str]:
             for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
 
 
+# ----------------------------------------------------------------------------------------------
+# the study state: an accumulator over chunks (init, merge, to_study, save, load)
+# ----------------------------------------------------------------------------------------------
+
+
+class StudyPlan(NamedTuple):
+    """The static description of a study that :func:`merge` and :func:`to_study` need (built by :func:`run`).
+
+    labels:      design names, in order.
+    n, seed:     number of samples and their seed.
+    chunk:       samples per chunk.
+    record:      record fields kept for the worst and random samples (() when none are kept).
+    record_all:  record fields kept for every sample.
+    keep_worst / keep_random: samples whose records are kept per design (at most n).
+    return_params: whether the state keeps the sampled value of every uncertainty path.
+    paths:       the uncertainty paths, in order.
+    key, parts:  the study's fingerprint (:func:`study_key`; :func:`_fingerprint`'s JSON), which a
+                 resumed state must match.
+    """
+
+    labels: tuple[str, ...]
+    n: int
+    seed: int
+    chunk: int
+    record: tuple[str, ...] = ()
+    record_all: tuple[str, ...] = ()
+    keep_worst: int = 0
+    keep_random: int = 0
+    return_params: bool = False
+    paths: tuple[str, ...] = ()
+    key: str = ""
+    parts: str = "{}"
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n // self.chunk)
+
+    @property
+    def simulated(self) -> tuple[str, ...]:
+        """The record fields every compiled call returns: ``record``, ``record_all`` and ``t`` when anything is kept."""
+        t = ("t",) if self.keep_worst or self.keep_random or self.record_all else ()
+        return tuple(dict.fromkeys(self.record + self.record_all + t))
+
+    def settings(self) -> dict[str, Any]:
+        """The settings that :func:`study_key` hashes besides scenario, designs and uncertainty."""
+        return {"n": self.n, "seed": self.seed, "chunk": self.chunk, "keep_worst": self.keep_worst,
+                "keep_random": self.keep_random, "record": list(self.record), "record_all": list(self.record_all),
+                "return_params": self.return_params}
+
+
+class Outputs(NamedTuple):
+    """One compiled call's outputs (NumPy), c × chunk samples first (c chunks, padding included).
+
+    metrics: {label: {metric: (c·chunk,)}} (see ``METRICS``).
+    records: {label: {field: (c·chunk, R)}} for :attr:`StudyPlan.simulated`.
+    params:  {path: (c·chunk,) + leaf shape} sampled values (``return_params``), else {}.
+    """
+
+    metrics: dict[str, dict[str, np.ndarray]]
+    records: dict[str, dict[str, np.ndarray]]
+    params: dict[str, np.ndarray]
+
+
+class Worst(NamedTuple):
+    """The k worst samples of one design so far, worst first (diverged first, ties by sample id).
+
+    score:   (k,) float64 rms_z1_late, inf if diverged.
+    ids:     (k,) int64 sample ids.
+    records: {field: (k, R)} their records.
+    """
+
+    score: np.ndarray
+    ids: np.ndarray
+    records: dict[str, np.ndarray]
+
+
+class _Spare:
+    """Full-size buffers behind one line of states.  Each state's row arrays are read-only views of the
+    first m rows of these buffers, and :func:`merge` writes only rows past them, so no state it was given
+    changes.  ``next_chunk`` is that of the newest state on the buffers, the only one merged in place."""
+
+    def __init__(self) -> None:
+        self.next_chunk = -1
+        self.buffers: dict[tuple[str, ...], np.ndarray] = {}
+
+    def append(self, name: tuple[str, ...], old: np.ndarray | None, new: np.ndarray, rows: int) -> np.ndarray:
+        """``old`` (m, ...) (None: m = 0) followed by ``new``: a read-only view of the first m + len(new) rows
+        of the buffer ``name`` (``rows`` rows in all; allocated, and ``old`` copied in, on first use)."""
+        m = 0 if old is None else len(old)
+        buf = self.buffers.get(name)
+        if buf is None:
+            buf = self.buffers[name] = np.empty((rows,) + new.shape[1:], new.dtype)
+            if m:
+                buf[:m] = old
+        buf[m:m + len(new)] = new
+        view = buf[:m + len(new)]
+        view.flags.writeable = False
+        return view
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class StudyState:
+    """What a study has accumulated after ``next_chunk`` chunks: NumPy arrays, m = min(next_chunk · chunk, n)
+    samples merged so far.
+
+    key, parts:  the study's fingerprint (:attr:`StudyPlan.key`, :attr:`StudyPlan.parts`).
+    next_chunk:  chunks merged, i.e. the next chunk to run.
+    random_ids:  (keep_random,) int64 sorted ids of the uniformly drawn samples whose records are kept.
+    metrics:     {label: {metric: (m,)}} (see ``METRICS``).
+    worst:       {label: :class:`Worst`} (keep_worst > 0).
+    random:      {label: {field: (r, R)}} records of the first r random_ids, those merged so far.
+    records_all: {label: {field: (m, R)}} (record_all).
+    params:      {path: (m,) + leaf shape} sampled values (return_params).
+    t:           (R,) record times once anything was recorded, else None.
+
+    A state is a value: :func:`merge` returns a new one and never changes the arrays of the one it is
+    given (the (m, ...) arrays are read-only views of buffers that merge extends past them, without a
+    copy per chunk).  :func:`save` / :func:`load` write and read it as .npz (:meth:`to_arrays`).
+    """
+
+    key: str
+    parts: str
+    next_chunk: int = 0
+    random_ids: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    metrics: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    worst: dict[str, Worst] = dataclasses.field(default_factory=dict)
+    random: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    records_all: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    params: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    t: np.ndarray | None = None
+    _spare: _Spare | None = dataclasses.field(default=None, repr=False)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The flat {name: array} form :func:`save` writes: ``format`` (:data:`STATE_VERSION`), ``key``,
+        ``parts``, ``next_chunk``, ``random_ids``, ``t`` (once set), ``metrics/<label>/<metric>``,
+        ``worst/<label>/score``, ``worst/<label>/ids``, ``worst/<label>/records/<field>``,
+        ``random/<label>/<field>``, ``records_all/<label>/<field>`` and ``params/<path>``."""
+        a = {"format": np.array(STATE_VERSION, np.int64), "key": np.array(self.key), "parts": np.array(self.parts),
+             "next_chunk": np.array(self.next_chunk, np.int64), "random_ids": self.random_ids}
+        if self.t is not None:
+            a["t"] = self.t
+        for group in ("metrics", "random", "records_all"):
+            a.update({f"{group}/{lab}/{f}": v for lab, d in getattr(self, group).items() for f, v in d.items()})
+        for lab, w in self.worst.items():
+            a.update({f"worst/{lab}/score": w.score, f"worst/{lab}/ids": w.ids})
+            a.update({f"worst/{lab}/records/{f}": v for f, v in w.records.items()})
+        a.update({f"params/{p}": v for p, v in self.params.items()})
+        return a
+
+    @staticmethod
+    def from_arrays(arrays: Mapping[str, Any], where: str = "state") -> StudyState:
+        """The state whose :meth:`to_arrays` is ``arrays``.  ValueError for anything else, e.g. the flat
+        dict of an older jaxdsc (``study_key``, ``metrics/...`` and no ``format``)."""
+        a = dict(arrays)
+        if "format" not in a:
+            if "study_key" in a:
+                raise ValueError(f"{where} was written by an older jaxdsc (flat format) and cannot be resumed; "
+                                 "start the study afresh")
+            raise ValueError(f"{where} is not a saved StudyState (no 'format' entry)")
+        if int(a["format"]) != STATE_VERSION:
+            raise ValueError(f"{where} has state format {int(a['format'])}, this jaxdsc reads format {STATE_VERSION}; "
+                             "start the study afresh")
+        groups: dict[str, dict[str, dict[str, np.ndarray]]] = {"metrics": {}, "random": {}, "records_all": {},
+                                                               "worst": {}}
+        params = {}
+        for name, v in a.items():
+            group, _, rest = name.partition("/")
+            if group == "params":
+                params[rest] = v
+            elif group in groups:
+                lab, _, f = rest.partition("/")
+                groups[group].setdefault(lab, {})[f] = v
+        try:
+            worst = {lab: Worst(d["score"], d["ids"], {f[8:]: v for f, v in d.items() if f.startswith("records/")})
+                     for lab, d in groups["worst"].items()}
+            return StudyState(str(a["key"]), str(a["parts"]), int(a["next_chunk"]), np.asarray(a["random_ids"], np.int64),
+                              groups["metrics"], worst, groups["random"], groups["records_all"], params, a.get("t"))
+        except KeyError as e:
+            raise ValueError(f"{where} lacks the entry {e}") from None
+
+
+def save(state: StudyState, path: str | os.PathLike[str]) -> Path:
+    """Write ``state`` to ``path`` as .npz (:meth:`StudyState.to_arrays`), atomically; returns the path."""
+    return atomic_savez(path, state.to_arrays())
+
+
+def load(path: str | os.PathLike[str]) -> StudyState:
+    """The state :func:`save` wrote to ``path``.  ValueError if the file cannot be read or holds another
+    format (e.g. the flat checkpoint of an older jaxdsc); FileNotFoundError if there is none."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a damaged file: zip, zlib, pickle and format errors
+        raise ValueError(f"cannot read {path} ({e})") from e
+    return StudyState.from_arrays(arrays, str(path))
+
+
+def init(plan: StudyPlan) -> StudyState:
+    """The state before the first chunk: nothing merged; ``random_ids`` drawn without replacement from
+    ``default_rng(seed + 1)``."""
+    rng = np.random.default_rng(plan.seed + 1)
+    ids = np.sort(rng.choice(plan.n, size=plan.keep_random, replace=False)) if plan.keep_random else np.zeros(0)
+    return StudyState(plan.key, plan.parts, 0, ids.astype(np.int64))
+
+
+def merge(state: StudyState, ci: int, out: Outputs, plan: StudyPlan) -> StudyState:
+    """The state after folding in one call's outputs: chunks ci, ci + 1, ... (as many as ``out`` holds),
+    where ci must be ``state.next_chunk`` (chunks merge in order; padding rows past n are dropped).
+
+    Pure: ``state`` and its arrays stay as they are.  The new rows go into spare rows of the buffers
+    behind ``state`` when it is the newest state on them, else into fresh buffers (one copy)."""
+    width = len(out.metrics[plan.labels[0]]["diverged"])
+    if ci != state.next_chunk or not 0 <= ci < plan.n_chunks or width == 0 or width % plan.chunk:
+        raise ValueError(f"merge: chunk {ci} ({width} rows) does not follow a state with next_chunk "
+                         f"{state.next_chunk} in a study of {plan.n_chunks} chunk(s) of {plan.chunk}")
+    idx = np.arange(ci * plan.chunk, ci * plan.chunk + width)
+    real = idx < plan.n
+    ids = idx[real]
+    spare = state._spare if state._spare is not None and state._spare.next_chunk == state.next_chunk else _Spare()
+    pos = np.searchsorted(state.random_ids, ids)  # the random ids among this call's samples
+    hit = (pos < plan.keep_random) & (state.random_ids[np.minimum(pos, plan.keep_random - 1)] == ids) \
+        if plan.keep_random else np.zeros(len(ids), bool)
+
+    def rows(group: str, lab: str, new: Mapping[str, np.ndarray], size: int) -> dict[str, np.ndarray]:
+        old = getattr(state, group).get(lab, {})
+        return {f: spare.append((group, lab, f), old.get(f), v, size) for f, v in new.items()}
+
+    params = {p: spare.append(("params", p), state.params.get(p), out.params[p][real], plan.n)
+              for p in plan.paths} if plan.return_params else {}
+    metrics, worst, random, records_all, t = {}, {}, {}, {}, state.t
+    for lab in plan.labels:
+        m = {k: out.metrics[lab][k][real] for k in METRICS}
+        metrics[lab] = rows("metrics", lab, m, plan.n)
+        recs = {f: v[real] for f, v in out.records[lab].items()}
+        if not recs:
+            continue
+        if t is None:
+            t = np.array(recs["t"][0])
+        if plan.record_all:
+            records_all[lab] = rows("records_all", lab, {f: recs[f] for f in plan.record_all}, plan.n)
+        if plan.keep_worst:
+            worst[lab] = _merge_worst(state.worst.get(lab), plan.keep_worst, ids, m, recs, plan.record)
+        if plan.keep_random and plan.record:
+            random[lab] = rows("random", lab, {f: recs[f][hit] for f in plan.record}, plan.keep_random)
+    spare.next_chunk = min(ci + width // plan.chunk, plan.n_chunks)
+    return StudyState(state.key, state.parts, spare.next_chunk, state.random_ids, metrics, worst, random, records_all,
+                      params, t, spare)
+
+
+def _merge_worst(w: Worst | None, k: int, ids: np.ndarray, m: Mapping[str, np.ndarray],
+                 recs: Mapping[str, np.ndarray], fields: tuple[str, ...]) -> Worst:
+    """The k worst of ``w`` and of this call's samples (``ids``, metrics ``m``, records ``recs``)."""
+    score = np.where(m["diverged"], np.inf, np.nan_to_num(np.asarray(m["rms_z1_late"], np.float64), nan=np.inf))
+    top = np.lexsort((ids, -score))[:k]
+    score, cid, crec = score[top], ids[top], {f: recs[f][top] for f in fields}
+    if w is not None:
+        score, cid = np.concatenate([w.score, score]), np.concatenate([w.ids, cid])
+        crec = {f: np.concatenate([w.records[f], crec[f]]) for f in fields}
+    order = np.lexsort((cid, -score))[:k]
+    return Worst(score[order], cid[order].astype(np.int64), {f: crec[f][order] for f in fields})
+
+
+def to_study(state: StudyState, plan: StudyPlan) -> Study:
+    """The :class:`Study` of a finished state (``next_chunk`` = the plan's number of chunks).  Its arrays
+    are copies, except ``records`` (the state's read-only arrays: n × R per field); ``Study.state`` is ``state``."""
+    if state.next_chunk != plan.n_chunks:
+        raise ValueError(f"to_study: the state holds {state.next_chunk} of the study's {plan.n_chunks} chunk(s)")
+    labels = list(plan.labels)
+    metrics = {lab: {k: np.array(state.metrics[lab][k]) for k in METRICS} for lab in labels}
+    kept: dict[str, dict[str, Any]] = {}
+    for lab in labels:
+        w = state.worst.get(lab)
+        worst = [] if w is None else [(float(s), int(i), {f: np.array(w.records[f][j]) for f in plan.record})
+                                      for j, (s, i) in enumerate(zip(w.score, w.ids, strict=True))]
+        rnd = state.random.get(lab, {})
+        kept[lab] = {"worst": worst, "random": [(int(i), {f: np.array(rnd[f][j]) for f in plan.record})
+                                                for j, i in enumerate(state.random_ids)]}
+    params = {p: np.array(state.params[p]) for p in plan.paths} if plan.return_params else None
+    records = {lab: dict(state.records_all[lab]) for lab in labels} if plan.record_all else {}  # no copy: the largest
+    return Study(labels=labels, metrics=metrics, summary={lab: summarize(metrics[lab]) for lab in labels}, kept=kept,
+                 n=plan.n, seed=plan.seed, chunk=plan.chunk, params=params, records=records,
+                 t=None if state.t is None else np.array(state.t), state=state)
+
+
+def _resumable(state: StudyState | Mapping[str, Any], plan: StudyPlan) -> StudyState:
+    """``state`` (a StudyState or its :meth:`~StudyState.to_arrays` form) if it belongs to ``plan``'s study;
+    ValueError naming what differs otherwise."""
+    if isinstance(state, Mapping):
+        state = StudyState.from_arrays(state)
+    if not isinstance(state, StudyState):
+        raise ValueError(f"state must be a StudyState (from on_chunk, Study.state or load) (got {type(state).__name__})")
+    if state.key != plan.key:
+        what = _differences(state.parts, plan.parts, plan.settings())
+        raise ValueError("state comes from a study with different settings ("
+                         + ("; ".join(what) or "scenario, gains, uncertainty, n, seed, chunk, keep/record options")
+                         + "); cannot resume from it")
+    if not 0 <= state.next_chunk <= plan.n_chunks:
+        raise ValueError(f"state: next_chunk {state.next_chunk} is outside [0, {plan.n_chunks}]")
+    m = min(state.next_chunk * plan.chunk, plan.n)
+    for name, v in state.to_arrays().items():
+        if name.split("/")[0] in ("metrics", "records_all", "params") and len(v) != m:
+            raise ValueError(f"state: {name} holds {len(v)} rows, expected {m} after {state.next_chunk} chunk(s)")
+    return state
+
+
 def run(
     sc: Scenario,
     gains: Gains | Sequence[Gains] | Mapping[str, Gains] | None,
@@ -570,11 +883,12 @@ def run(
     record: Sequence[str] = ("t", "z1", "v"),
     shard: bool = False,
     progress: Callable[[int, int], None] | None = None,
-    state: Mapping[str, np.ndarray] | None = None,
-    on_chunk: Callable[[int, dict[str, np.ndarray]], None] | None = None,
+    state: StudyState | Mapping[str, np.ndarray] | None = None,
+    on_chunk: Callable[[int, StudyState], None] | None = None,
     return_params: bool = False,
     record_all: Sequence[str] = (),
     multiprocess: bool = False,
+    workers: int | None = None,
 ) -> Study:
     """Evaluate ``n`` perturbed closed loops for each gain set, streamed in chunks.
 
@@ -599,14 +913,20 @@ def run(
                   (``multihost_utils.process_allgather``) and every process returns the same Study,
                   identical to a single-process run.  A resumed ``state`` must be the same on every
                   process (e.g. read from a shared directory).  See docs/scaling.md.
+    workers:      compiled calls run at once, from as many threads (:func:`jaxdsc.sim.map_threads`;
+                  None: :func:`jaxdsc.sim.default_workers`, one per core on a CPU ÷ the devices a
+                  sharded call spans).  The chunks are merged in order, so the Study is the same
+                  for any ``workers``; only the wall time changes.
     return_params: also return the sampled value of every uncertainty path (``Study.params``).
     progress:     ``progress(chunks_done, n_chunks)`` after each compiled call (one chunk, or one
                   per device when sharded).
-    on_chunk:     ``on_chunk(chunks_done, state)`` after each compiled call; ``state`` is a flat dict of
-                  NumPy arrays (save it with ``np.savez``).  An exception raised there stops the
-                  study (the state handed over is complete up to that chunk).
-    state:        a state from ``on_chunk`` (or ``Study.state``) to resume from; it must come
-                  from a study with the same settings (checked: ValueError otherwise).
+    on_chunk:     ``on_chunk(chunks_done, state)`` after each compiled call (after each round with
+                  ``multiprocess``), with the :class:`StudyState` so far (write it with :func:`save`).
+                  An exception raised there stops the study (the state handed over is complete up to
+                  that chunk).
+    state:        a :class:`StudyState` to resume from (from ``on_chunk``, ``Study.state`` or
+                  :func:`load`; or its :meth:`~StudyState.to_arrays` dict); it must come from a study
+                  with the same settings (checked: ValueError naming what differs otherwise).
 
     Raises ValueError for invalid scenarios, specs that allow invalid samples (see
     :meth:`Uncertainty.validate`) and bad arguments.
@@ -636,169 +956,64 @@ def run(
     uncertainty.validate(sc)
 
     need_rec = keep_worst > 0 or keep_random > 0
-    rec_keep = tuple(dict.fromkeys(record)) if need_rec else ()
-    rec_all = tuple(dict.fromkeys(record_all))
-    rec = tuple(dict.fromkeys(rec_keep + rec_all + (("t",) if (need_rec or rec_all) else ())))
-    bad = set(rec) - set(sim.ALL_RECORD_FIELDS)
+    plan = StudyPlan(tuple(labels), n, seed, chunk, tuple(dict.fromkeys(record)) if need_rec else (),
+                     tuple(dict.fromkeys(record_all)), keep_worst, keep_random, bool(return_params), uncertainty.paths)
+    bad = set(plan.simulated) - set(sim.ALL_RECORD_FIELDS)
     if bad:
         raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(sim.ALL_RECORD_FIELDS)}")
+    plan = plan._replace(key=study_key(sc, designs, uncertainty, plan.settings()),
+                         parts=_fingerprint(sc, designs, uncertainty, plan.settings()))
+    state = init(plan) if state is None else _resumable(state, plan)
 
     n_proc, proc = (jax.process_count(), jax.process_index()) if multiprocess else (1, 0)
-    sharding = None
-    n_dev = 1
-    if shard:
-        sharding = batch_sharding()
-        n_dev = int(sharding.mesh.size)
+    sharding = batch_sharding() if shard else None
+    n_dev = 1 if sharding is None else int(sharding.mesh.size)
+    workers = sim.check_workers(workers, n_dev)
+    if sharding is not None:
         gains_f = {lab: jax.device_put(g, _replicated(sharding)) for lab, g in gains_f.items()}
-
-    settings = {"n": n, "seed": seed, "chunk": chunk, "keep_worst": keep_worst, "keep_random": keep_random,
-                "record": list(rec_keep), "record_all": list(rec_all), "return_params": bool(return_params)}
-    key = study_key(sc, designs, uncertainty, settings)
-    parts = _fingerprint(sc, designs, uncertainty, settings)
-    n_chunks = -(-n // chunk)
-    if state is not None:
-        st = {k: np.array(v) for k, v in state.items()}
-        if str(st.get("study_key", "")) != key:
-            what = _differences(str(st["study_parts"]), parts, settings) if "study_parts" in st else []
-            raise ValueError("state comes from a study with different settings ("
-                             + ("; ".join(what) or "scenario, gains, uncertainty, n, seed, chunk, keep/record options")
-                             + "); cannot resume from it")
-        if not 0 <= int(st["next_chunk"]) <= n_chunks:
-            raise ValueError(f"state: next_chunk {int(st['next_chunk'])} is outside [0, {n_chunks}]")
-    else:
-        st = {"study_key": np.array(key), "next_chunk": np.array(0, np.int64)}
-    st["study_parts"] = np.array(parts)
-    random_ids = np.sort(np.random.default_rng(seed + 1).choice(n, size=keep_random, replace=False)) \
-        if keep_random else np.zeros(0, np.int64)
-    st["random_ids"] = random_ids.astype(np.int64)
     base = jax.random.PRNGKey(seed)
 
-    def compute(ci: int) -> dict[str, np.ndarray]:
-        """Outputs of the compiled call that runs chunks ci .. ci + n_dev - 1 (NumPy)."""
-        idx = np.arange(ci * chunk, (ci + n_dev) * chunk)
-        idx_c = np.minimum(idx, n - 1)
-        parts = [_sample_jit(sc, base, jnp.asarray(idx_c[j * chunk:(j + 1) * chunk], jnp.int32), uncertainty)
+    def compute(ci: int) -> Outputs:
+        """Outputs of the compiled call that runs chunks ci .. ci + n_dev - 1 (rows past n repeat sample n - 1)."""
+        idx = np.minimum(np.arange(ci * chunk, (ci + n_dev) * chunk), n - 1)
+        parts = [_sample_jit(sc, base, jnp.asarray(idx[j * chunk:(j + 1) * chunk], jnp.int32), uncertainty)
                  for j in range(n_dev)]
         batch, vals = parts[0] if n_dev == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
-        _check_chunk(batch, idx_c)
-        out = {f"params/{path}": np.asarray(v) for path, v in vals.items()} if return_params else {}
+        _check_chunk(batch, idx)
         if sharding is not None:
             batch = jax.device_put(batch, sharding)
-        for lab in labels:
-            m, recs = run_chunk(batch, gains_f[lab], rec)
-            out.update({f"m/{lab}/{k}": np.asarray(v) for k, v in m.items()})
-            out.update({f"r/{lab}/{f}": np.asarray(v) for f, v in recs.items()})
-        return out
+        sims = {lab: run_chunk(batch, gains_f[lab], plan.simulated) for lab in labels}
+        return jax.tree.map(np.asarray, Outputs({lab: m for lab, (m, _) in sims.items()},
+                                                {lab: r for lab, (_, r) in sims.items()}, vals if return_params else {}))
 
-    def merge(ci: int, out: Mapping[str, np.ndarray]) -> None:
-        """Fold one call's outputs into the study state (in chunk order)."""
-        idx = np.arange(ci * chunk, (ci + n_dev) * chunk)
-        real = idx < n
-        ids = idx[real]
-        if return_params:
-            for path in uncertainty.paths:
-                v = out[f"params/{path}"][real]
-                k = f"params/{path}"
-                if k not in st:
-                    st[k] = np.zeros((n,) + v.shape[1:], v.dtype)
-                st[k][ids] = v
-        for lab in labels:
-            m = {k: out[f"m/{lab}/{k}"][real] for k in METRICS}
-            for k in METRICS:
-                sk = f"metrics/{lab}/{k}"
-                if sk not in st:
-                    st[sk] = np.zeros(n, m[k].dtype)
-                st[sk][ids] = m[k]
-            if not rec:
-                continue
-            recs = {f: out[f"r/{lab}/{f}"][real] for f in rec}
-            if "t" not in st:
-                st["t"] = recs["t"][0].copy()
-            for f in rec_all:
-                sk = f"all/{lab}/{f}"
-                if sk not in st:
-                    st[sk] = np.zeros((n,) + recs[f].shape[1:], recs[f].dtype)
-                st[sk][ids] = recs[f]
-            if keep_worst:
-                _merge_worst(st, lab, keep_worst, ids, m, recs, rec_keep)
-            if keep_random:
-                pos = np.searchsorted(random_ids, ids)
-                hit = (pos < keep_random) & (random_ids[np.minimum(pos, keep_random - 1)] == ids)
-                for f in rec_keep:
-                    sk = f"random/{lab}/{f}"
-                    if sk not in st:
-                        st[sk] = np.zeros((keep_random,) + recs[f].shape[1:], recs[f].dtype)
-                    st[sk][pos[hit]] = recs[f][hit]
-
-    def finish(done: int) -> None:
-        st["next_chunk"] = np.array(done, np.int64)
+    def hand_over(state: StudyState) -> None:
         if on_chunk is not None:
-            on_chunk(done, st)
+            on_chunk(state.next_chunk, state)
         if progress is not None:
-            progress(done, n_chunks)
+            progress(state.next_chunk, plan.n_chunks)
 
     # one compiled call runs n_dev chunks (one per device when sharded); each chunk is sampled
     # on its own and every device computes exactly what an unsharded call on that chunk would.
     # With several processes, consecutive calls go to processes round-robin and every process
     # merges all of them in chunk order, so each ends with the single-process state.
-    first = int(st["next_chunk"])
-    calls = list(range(first, n_chunks, n_dev))
+    calls = list(range(state.next_chunk, plan.n_chunks, n_dev))
     if n_proc == 1:
-        for ci in calls:
-            merge(ci, compute(ci))
-            finish(min(ci + n_dev, n_chunks))
+        for ci, out in zip(calls, sim.map_threads(compute, calls, workers), strict=True):
+            state = merge(state, ci, out, plan)
+            hand_over(state)
     else:
         from jax.experimental import multihost_utils
 
-        multihost_utils.assert_equal(np.array([first, n_chunks]), "montecarlo.run: processes resume different states")
+        multihost_utils.assert_equal(np.array([state.next_chunk, plan.n_chunks]),
+                                     "montecarlo.run: processes resume different states")
         for g in range(0, len(calls), n_proc):
             group = calls[g:g + n_proc]
             mine = group[min(proc, len(group) - 1)]  # the short last group: repeat a call, drop it below
             every = multihost_utils.process_allgather(compute(mine))
             for p, ci in enumerate(group):
-                merge(ci, {k: v[p] for k, v in every.items()})
-            finish(min(group[-1] + n_dev, n_chunks))
-    return _study_from_state(st, labels, n, seed, chunk, rec_keep, rec_all, keep_worst, keep_random, return_params,
-                             uncertainty)
-
-
-def _merge_worst(st: dict, lab: str, k: int, ids: np.ndarray, m: dict, recs: dict, fields: tuple[str, ...]) -> None:
-    score = np.where(m["diverged"], np.inf, np.nan_to_num(np.asarray(m["rms_z1_late"], np.float64), nan=np.inf))
-    top = np.lexsort((ids, -score))[:k]
-    p = f"worst/{lab}/"
-    if p + "ids" in st:
-        score = np.concatenate([st[p + "score"], score[top]])
-        cid = np.concatenate([st[p + "ids"], ids[top]])
-        crec = {f: np.concatenate([st[p + f], recs[f][top]]) for f in fields}
-    else:
-        score, cid, crec = score[top], ids[top], {f: recs[f][top] for f in fields}
-    order = np.lexsort((cid, -score))[:k]
-    st[p + "score"] = score[order]
-    st[p + "ids"] = cid[order].astype(np.int64)
-    for f in fields:
-        st[p + f] = crec[f][order]
-
-
-def _study_from_state(st: dict, labels: list[str], n: int, seed: int, chunk: int, rec_keep: tuple[str, ...],
-                      rec_all: tuple[str, ...], keep_worst: int, keep_random: int, return_params: bool,
-                      unc: Uncertainty) -> Study:
-    metrics = {lab: {k: st[f"metrics/{lab}/{k}"].copy() for k in METRICS} for lab in labels}
-    summary = {lab: summarize(metrics[lab]) for lab in labels}
-    kept: dict[str, dict[str, Any]] = {}
-    for lab in labels:
-        worst = []
-        if keep_worst:
-            p = f"worst/{lab}/"
-            worst = [(float(s), int(i), {f: st[p + f][j] for f in rec_keep})
-                     for j, (s, i) in enumerate(zip(st[p + "score"], st[p + "ids"], strict=True))]
-        rnd = []
-        if keep_random:
-            rnd = [(int(i), {f: st[f"random/{lab}/{f}"][j] for f in rec_keep}) for j, i in enumerate(st["random_ids"])]
-        kept[lab] = {"worst": worst, "random": rnd}
-    params = {p: st[f"params/{p}"].copy() for p in unc.paths} if return_params else None
-    records = {lab: {f: st[f"all/{lab}/{f}"] for f in rec_all} for lab in labels} if rec_all else {}
-    return Study(labels=labels, metrics=metrics, summary=summary, kept=kept, n=n, seed=seed, chunk=chunk,
-                 params=params, records=records, t=st.get("t"), state=st)
+                state = merge(state, ci, jax.tree.map(lambda v, p=p: v[p], every), plan)
+            hand_over(state)
+    return to_study(state, plan)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -850,10 +1065,8 @@ def write_study(out: Any, study: Study, info: Mapping[str, Any], fmt: str = "png
     :func:`summarize`, the paired comparison of a second design against the first, parameter
     sensitivities (:func:`jaxdsc.stats.sensitivity` of rms_z1_late), the worst samples, and the file
     list (plus ``extra_files``, files the caller keeps there).  Returns (paths written, summary)."""
-    from pathlib import Path
-
     from . import plotting
-    from ._io import atomic_savez, atomic_write_text, dumps
+    from ._io import atomic_write_text, dumps
 
     out = Path(out)
     if study.params is None:

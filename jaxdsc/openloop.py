@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import delay, plants
+from . import _ops, delay, plants
 from ._pytree import pytree_dataclass
 from .plants import Plant, PlantParams
 from .scenario import delay_violation
@@ -129,12 +129,7 @@ def simulate_open_loop(
         t = k.astype(dtype) * h
         node = plants.buffered_signals(plant, x, F)
         buf = delay.write(buf, k, node)  # write first, then read (in place, no copy)
-        k1 = deriv(t, 0.0, k, buf, node, x, F)
-        k2 = deriv(t + 0.5 * h, 0.5, k, buf, node, x + 0.5 * h * k1[0], F + 0.5 * h * k1[1])
-        k3 = deriv(t + 0.5 * h, 0.5, k, buf, node, x + 0.5 * h * k2[0], F + 0.5 * h * k2[1])
-        k4 = deriv(t + h, 1.0, k, buf, node, x + h * k3[0], F + h * k3[1])
-        x = x + (h / 6.0) * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
-        F = F + (h / 6.0) * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+        (x, F), _ = _ops.rk4(lambda y, c, _: (deriv(t + c * h, c, k, buf, node, *y), None), (x, F), h)
         return (k + 1, x, F, buf), None
 
     def interval(carry: tuple[Array, Array, Array, Array], _: None) -> tuple[tuple, tuple[Array, Array]]:

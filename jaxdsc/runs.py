@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import controllers, montecarlo, observer, plotting, presets, scenario, sim, tune
+from . import adjoint, controllers, montecarlo, observer, plotting, presets, scenario, sim, tune
 from ._cli import cpu_model
 from ._io import DirectoryInUse, atomic_write_bytes, atomic_write_text, dumps, lock_dir
 
@@ -261,8 +261,7 @@ def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
 
 def nominal_rollout(sc: Any, gains: Any, weights: Any) -> Any:
     """One loop of ``sc`` with ``gains`` recording ``RECORD`` (NumPy leaves)."""
-    res = sim.rollout(sc.replace(gains=gains), record=RECORD, v_limit=float(weights.v_limit),
-                      v_soft=float(weights.v_soft))
+    res = sim.rollout(sc.replace(gains=gains), record=RECORD, limits=weights.limits)
     return jax.tree.map(lambda x: None if x is None else np.asarray(x), res)
 
 
@@ -348,15 +347,21 @@ def sample_plants(sc: Any, n: int, seed: int, what: str) -> Any:
     return batch
 
 
+ADJOINTS = {"reverse": adjoint.Tape(), "forward": adjoint.Forward()}  # the settings' (and CLI's) "mode"
+
+
 def make_method(settings: Mapping[str, Any]) -> Any:
     """The tune method object of a run's settings."""
     try:
         if method_of(settings) == "adam":
             opt = tune.make_optimizer(lr=settings["lr"], iters=settings["schedule_iters"], clip=settings["clip"])
             sv, sc = settings.get("smooth", (0.0, 0.0))
-            return tune.Gradient(opt=opt, mode=settings["mode"], objective=settings["objective"],
+            return tune.Gradient(opt=opt, adjoint=ADJOINTS[settings["mode"]], objective=settings["objective"],
                                  smooth_vdot=sv, smooth_chat=sc)
-        return tune.make_method(settings["method"], **settings["method_options"])
+        options = dict(settings["method_options"])
+        if "mode" in options:
+            options["adjoint"] = ADJOINTS[options.pop("mode")]
+        return tune.make_method(settings["method"], **options)
     except ValueError as e:
         raise RunError(str(e)) from e
 
@@ -459,7 +464,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
         meta["sessions"] = list(meta.get("sessions", [])) + [{"start": session_start, "from_iter": state.it}]
         say(f"resuming {ck_path} at iteration {state.it} (best cost {state.best_cost:.6g})")
     else:
-        state = tune.init_state(space, base_gains, method)
+        state = tune.init(space, base_gains, method)
         log_rows = []
         meta = {"started": session_start, "train_wall_s": 0.0, "sessions": [{"start": session_start, "from_iter": 0}]}
 

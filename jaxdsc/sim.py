@@ -17,10 +17,13 @@ tuner and Monte Carlo are thin layers over it.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
+import itertools
 import math
-from collections.abc import Sequence
+import os
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 import jax
@@ -29,12 +32,14 @@ import numpy as np
 
 from . import _ops, delay, hysteresis, plants
 from ._pytree import pytree_dataclass, static_field
+from .adjoint import Adjoint, Direct, Loop
+from .adjoint import check as check_adjoint
 from .controller import ControllerState
 from .scenario import Scenario, SimConfig, as_float, batch_shape, history_length, validate
 
 Array = jax.Array
 
-TAPE_CHUNK = 500  # steps per recomputed segment of the tape reverse mode (see _tape_scan)
+DIRECT = Direct()  # the default adjoint of a simulation
 
 RECORD_FIELDS = (  # the default record: everything the paper's DSC has
     "t", "y", "yr", "z1", "x", "x_hat", "v", "phi", "c_hat", "beta1_hat", "eps1_hat",
@@ -160,10 +165,11 @@ class SimState:
 @pytree_dataclass
 class EffortLimits:
     """The cost's settings the loop itself needs (traced scalars, see :class:`Integrals`):
-    M of the effort penalty (``v_limit``) and the softness (v units) of the smooth peak (``v_soft``)."""
+    M of the effort penalty (``v_limit``) and the softness (v units) of the smooth peak (``v_soft``).
+    The traced part of ``tune.CostWeights`` that enters the loop (``CostWeights.limits``)."""
 
-    v_limit: Array
-    v_soft: Array
+    v_limit: Array = 25.0
+    v_soft: Array = 0.5
 
 
 @pytree_dataclass
@@ -293,8 +299,7 @@ def init_state(sc: Scenario) -> SimState:
     return SimState(k=jnp.zeros((), jnp.int32), z=z, diverged=jnp.zeros(b, bool), buf=buf, layout=layout)
 
 
-def prepare(sc: Scenario, v_limit: float | Array = 25.0, v_soft: float | Array = 0.5,
-            a: Any = None) -> tuple[Prepared, SimState]:
+def prepare(sc: Scenario, limits: EffortLimits | None = None, a: Any = None) -> tuple[Prepared, SimState]:
     """The per-run constants of :func:`step` and the initial carry, for one loop or a batch-last
     scenario (one trailing batch axis).  ``a``: the controller's constants, if already computed
     (default: ``controller.prepare`` of the gains)."""
@@ -303,7 +308,8 @@ def prepare(sc: Scenario, v_limit: float | Array = 25.0, v_soft: float | Array =
         a = jax.vmap(prep_fn, in_axes=-1)(sc.gains) if _batch(sc) else prep_fn(sc.gains)
     s0 = init_state(sc)
     dtype = sc.x0.dtype
-    limits = EffortLimits(jnp.asarray(v_limit, dtype), jnp.asarray(v_soft, dtype))
+    lim = EffortLimits() if limits is None else limits
+    limits = EffortLimits(jnp.asarray(lim.v_limit, dtype), jnp.asarray(lim.v_soft, dtype))
     return Prepared(sc=sc, a=a, safe=s0.z[: s0.layout.n_dyn], limits=limits), s0
 
 
@@ -403,15 +409,16 @@ def _advance(
     deriv = functools.partial(_derivative, prep, noise)
     dyn0 = lay.unpack(y0)
 
-    def f(y: Array, *args: Any) -> tuple[Array, Any]:  # the packed derivative
-        d, out = deriv(*args[:3], lay.unpack(y), *args[3:])
+    stage_loc = {0.0: l0, 0.5: lh, 1.0: l1}
+
+    def f(y: Array, c: float, first: Any) -> tuple[Array, Any]:  # the packed derivative at stage t_k + c h
+        # the backlash segment starts from (u_k, v_k) of the step's first stage (S-2)
+        u_ref, v_ref = (s.u, s.v_prev) if first is None else (first[2], first[0])
+        d, out = deriv(t + c * h, stage_loc[c], node_sig, lay.unpack(y), u_ref, v_ref)
         return lay.pack(d, nb), out
 
-    k1, (v_k, _, u_k) = f(y0, t, l0, node_sig, s.u, s.v_prev)
-    k2, _ = f(y0 + (0.5 * h) * k1, t + 0.5 * h, lh, node_sig, u_k, v_k)
-    k3, _ = f(y0 + (0.5 * h) * k2, t + 0.5 * h, lh, node_sig, u_k, v_k)
-    k4, _ = f(y0 + h * k3, t + h, l1, node_sig, u_k, v_k)
-    new = y0 + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)  # one vectorised loop over the packed rows
+    # packed: the RK4 combine is one vectorised loop over the rows
+    new, (v_k, _, u_k) = _ops.rk4(f, y0, h)
     dyn = lay.unpack(new)
     ctrl = sc.controller.project(sc, dyn.ctrl)  # e.g. the ĉ projection (S-8)
     new = lay.pack(dyn.replace(ctrl=ctrl), nb)
@@ -480,31 +487,21 @@ def _bound(sc: Scenario) -> float:
 def simulate(
     sc: Scenario,
     record: Sequence[str] | None = RECORD_FIELDS,
-    v_limit: float | Array = 25.0,
-    checkpoint: bool | str = False,
-    levels: int = 3,
-    v_soft: float | Array = 0.5,
-    chunk: int = TAPE_CHUNK,
+    limits: EffortLimits | None = None,
+    adjoint: Adjoint = DIRECT,
 ) -> Result:
     """Run one closed loop (un-batched, pure, traceable: use under jit/vmap/grad).
 
-    record:     names of the fields to record every ``config.stride`` steps (see ``Result``);
-                ``None`` or ``()`` records nothing (cheapest; for costs and gradients).
-    v_limit:    M of the effort penalty integral (traced).
-    v_soft:     softness s (v units, traced) of the smooth peak ``Integrals.lse_v``.
-    checkpoint: how reverse mode stores the trajectory (False: plain autodiff, O(T) buffers).
-                With nothing recorded: ``True`` or ``"tape"`` keeps a tape of the node samples
-                and the small carry every ``chunk`` steps (one recomputation; memory ≈ T × S +
-                chunk × per-step residuals; the default of the gradient path, see
-                :func:`_tape_scan`); ``"nested"`` runs the steps as a ``levels``-deep nest of
-                checkpointed scans (memory ≈ levels · T^(1/levels) buffer-sized carries,
-                ``levels`` recomputations).  With records, each record interval is checkpointed.
-    levels:     nesting depth of ``checkpoint="nested"`` (default 3).
-    chunk:      steps per recomputed segment of ``checkpoint="tape"``.
+    record:  names of the fields to record every ``config.stride`` steps (see ``Result``);
+             ``None`` or ``()`` records nothing (cheapest; for costs and gradients).
+    limits:  :class:`EffortLimits` of the effort integrals (traced; default M = 25, s = 0.5).
+    adjoint: how the scan is differentiated (:mod:`jaxdsc.adjoint`: ``Direct()``, the default;
+             ``Tape(chunk)``, ``Nested(levels)``, ``Forward()``).  With records, the schemes with
+             the buffer's custom VJP checkpoint each record interval instead.
 
     ``sc`` must already be validated (see :func:`rollout`).  Shapes: see :class:`Result`.
     """
-    return _run(sc, sc.controller.prepare(sc.gains), record, v_limit, checkpoint, levels, v_soft, chunk)
+    return _run(sc, sc.controller.prepare(sc.gains), record, limits, adjoint)
 
 
 def to_batch_last(batch: Scenario) -> Scenario:
@@ -515,44 +512,41 @@ def to_batch_last(batch: Scenario) -> Scenario:
 def simulate_batch(
     batch: Scenario,
     record: Sequence[str] | None = RECORD_FIELDS,
-    v_limit: float | Array = 25.0,
-    checkpoint: bool | str = False,
-    levels: int = 3,
-    v_soft: float | Array = 0.5,
-    chunk: int = TAPE_CHUNK,
+    limits: EffortLimits | None = None,
+    adjoint: Adjoint = DIRECT,
 ) -> Result:
-    """Run a stacked batch (leading axis B, see :func:`jaxdsc.stack`) as one scan.
+    """Run a stacked batch (leading axis B, see :func:`jaxdsc.stack`) as one scan; arguments as
+    :func:`simulate`.
 
     Numerically the same as ``jax.vmap(simulate)`` but internally *batch-last*: every per-trajectory
     quantity is a contiguous (B,) vector and component axes lead, which XLA fuses into far fewer,
     larger loops than the vmapped batch-first layout.  Result fields have the leading batch axis.
     """
     a = jax.vmap(batch.controller.prepare)(batch.gains)
-    res = _run(to_batch_last(batch), a, record, v_limit, checkpoint, levels, v_soft, chunk)
+    res = _run(to_batch_last(batch), a, record, limits, adjoint)
     # records are (R, ..., B) -> (B, R, ...); per-trajectory fields are already (B,)
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0) if x.ndim >= 2 else x, res)
 
 
-def _run(
-    sc: Scenario,
-    a: Array,
-    record: Sequence[str] | None,
-    v_limit: float | Array,
-    checkpoint: bool | str,
-    levels: int,
-    v_soft: float | Array = 0.5,
-    chunk: int = TAPE_CHUNK,
-) -> Result:
+def _loop(steps: int) -> Loop:
+    """The closed loop as :mod:`jaxdsc.adjoint` drivers see it; p = (scenario, limits, a)."""
+    return Loop(start=lambda p: prepare(*p), step=step, node=lambda prep, s: _node(prep, s)[1], steps=steps)
+
+
+def _run(sc: Scenario, a: Any, record: Sequence[str] | None, limits: EffortLimits | None, adjoint: Adjoint) -> Result:
     cfg: SimConfig = sc.config
-    if checkpoint not in (False, True, "tape", "nested"):
-        raise ValueError(f"checkpoint must be False, True, 'tape' or 'nested' (got {checkpoint!r})")
+    check_adjoint(adjoint)
     bad = set(record or ()) - set(ALL_RECORD_FIELDS)
     if bad:
         raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(ALL_RECORD_FIELDS)}")
     have = set(LOOP_FIELDS) | set(sc.controller.record_fields)
     fields = tuple(f for f in record or () if f in have)  # the others stay None
-    prep, s0 = prepare(sc, v_limit, v_soft, a)
-    body = functools.partial(step, prep, buffer_vjp=bool(checkpoint))
+    limits = EffortLimits() if limits is None else limits
+    if not fields:
+        s_final = adjoint.run(_loop(cfg.steps), (sc, limits, a))
+        return Result(diverged=s_final.diverged, t_diverged=s_final.t_diverged, integrals=s_final.acc)
+    prep, s0 = prepare(sc, limits, a)
+    body = functools.partial(step, prep, buffer_vjp=adjoint.vjp)
 
     def inner(s: SimState, _: None) -> tuple[SimState, None]:
         return body(s), None
@@ -561,156 +555,14 @@ def _run(
         s, _ = jax.lax.scan(inner, s, None, length=cfg.stride)
         return s, _observe(sc, s, fields)
 
-    if checkpoint and not fields:
-        if checkpoint == "nested":
-            s_final = _nested_scan(body, s0, cfg.steps, levels)
-        else:
-            s_final = _tape_scan(sc, a, prep.limits, chunk)
-        return Result(diverged=s_final.diverged, t_diverged=s_final.t_diverged, integrals=s_final.acc)
-    if checkpoint:
-        interval = jax.checkpoint(interval)  # type: ignore[assignment]
-    n_int = cfg.steps // cfg.stride
-    s_final, recs = jax.lax.scan(interval, s0, None, length=n_int)
+    s_final, recs = jax.lax.scan(adjoint.interval(interval), s0, None, length=cfg.steps // cfg.stride)
     rec0 = _observe(sc, s0, fields)
     recs = jax.tree.map(lambda r0, r: jnp.concatenate([r0[None], r], axis=0), rec0, recs)
     return Result(diverged=s_final.diverged, t_diverged=s_final.t_diverged, integrals=s_final.acc, **recs)
 
 
-def _nested_scan(f: Any, s: SimState, steps: int, levels: int) -> SimState:
-    """Apply ``f`` ``steps`` times as a ``levels``-deep nest of checkpointed scans."""
-    if steps <= 0:
-        return s
-    if levels <= 1 or steps <= 64:
-        return jax.lax.scan(lambda c, _: (f(c), None), s, None, length=steps)[0]
-    m = int(math.ceil(steps ** (1.0 / levels)))
-    inner = steps // m
-    rem = steps - m * inner
-    inner_fn = jax.checkpoint(lambda c: _nested_scan(f, c, inner, levels - 1))
-    s = jax.lax.scan(lambda c, _: (inner_fn(c), None), s, None, length=m)[0]
-    return _nested_scan(f, s, rem, levels - 1)
-
-
-# ----------------------------------------------------------------------------------------------
-# reverse mode with a tape of node samples
-# ----------------------------------------------------------------------------------------------
-
-
-def _buffer_at(buf0: Array, tape: Array, k0: Array) -> Array:
-    """The ring buffer at the start of step ``k0`` (before its write), rebuilt from the initial
-    buffer ``buf0`` (S, L, *batch) and the tape (T, S, *batch) of the node samples that steps
-    0 .. T-1 wrote: column c holds the latest node n < k0 with n = c (mod L), or its initial
-    value when no step has written it yet."""
-    length = buf0.shape[1]
-    n = k0 - 1 - jnp.remainder(k0 - 1 - jnp.arange(length), length)  # (L,)
-    vals = jnp.moveaxis(jnp.take(tape, jnp.maximum(n, 0), axis=0), 0, 1)  # (S, L, *batch)
-    have = (n >= 0).reshape((1, length) + (1,) * (buf0.ndim - 2))
-    return jnp.where(have, vals, buf0)
-
-
-def _segment_length(steps: int, chunk: int) -> int:
-    """``chunk`` (clipped to [1, steps]), lowered to a divisor of ``steps`` if one lies in
-    [chunk/2, chunk]: without a shorter tail segment the step is compiled into fewer loops."""
-    chunk = max(1, min(int(chunk), steps))
-    for d in range(chunk, (chunk + 1) // 2 - 1, -1):
-        if d > 0 and steps % d == 0:
-            return d
-    return chunk
-
-
-def _tape_scan(sc: Scenario, a: Array, limits: EffortLimits, chunk: int) -> SimState:
-    """The carry (``buf=None``) after ``config.steps`` steps, with a reverse-mode rule that
-    needs no buffer-sized checkpoints.
-
-    The carry is ~40 numbers per trajectory plus the ring buffer (S × L, 22,412 numbers in the
-    example at the default step), so checkpointing carries means checkpointing buffers.  Every
-    buffer the step ever holds is, however, a window of the node samples written so far.  The
-    forward pass of the gradient therefore keeps a *tape* of those samples (T × S per
-    trajectory, written in place by the scan) and the small carry every ``chunk`` steps.  The
-    backward pass walks the chunks in reverse: it rebuilds the chunk's starting buffer from the
-    tape (:func:`_buffer_at`), recomputes the chunk with its residuals (the ring buffer's custom
-    VJP, no per-step rematerialisation) and pulls the cotangents of the carry, of the
-    buffer and of the scenario back through it.  Cost: one forward pass, one recomputation and
-    one backward pass; memory: tape + chunk × per-step residuals, independent of L.
-    """
-    steps = sc.config.steps
-    chunk = _segment_length(steps, chunk)
-    n_full, rem = divmod(steps, chunk)
-    p = (sc, a, limits)
-    for leaf in jax.tree.leaves(p):
-        if not jnp.issubdtype(jnp.result_type(leaf), jnp.inexact):
-            raise ValueError(f"tape reverse mode needs a floating-point scenario (got a {jnp.result_type(leaf)} leaf)")
-
-    def parts(p_: tuple, grad: bool) -> tuple[Prepared, SimState, Any]:
-        sc_, a_, lim = p_
-        prep, s0 = prepare(sc_, lim.v_limit, lim.v_soft, a_)
-        return prep, s0, functools.partial(step, prep, buffer_vjp=grad, remat=False)
-
-    def scan_n(body: Any, s: SimState, n: int) -> SimState:
-        return jax.lax.scan(lambda c, _: (body(c), None), s, None, length=n)[0]
-
-    @jax.custom_vjp
-    def run(p_: tuple) -> SimState:
-        _, s0, body = parts(p_, False)
-        return scan_n(body, s0, steps).replace(buf=None)
-
-    def run_fwd(p_: tuple) -> tuple[SimState, tuple]:
-        prep, s0, body = parts(p_, False)
-
-        def one(s: SimState, _: None) -> tuple[SimState, Array]:
-            return body(s), _node(prep, s)[1]
-
-        def block(s: SimState, _: None) -> tuple[SimState, tuple[SimState, Array]]:
-            s_next, sig = jax.lax.scan(one, s, None, length=chunk)
-            return s_next, (s.replace(buf=None), sig)
-
-        s, (starts, sig) = jax.lax.scan(block, s0, None, length=n_full)
-        tail = s.replace(buf=None)
-        s, sig_tail = jax.lax.scan(one, s, None, length=rem)
-        tape = jnp.concatenate([sig.reshape((n_full * chunk,) + sig.shape[2:]), sig_tail])
-        return s.replace(buf=None), (p_, starts, tail, tape)
-
-    def run_bwd(res: tuple, ct: SimState) -> tuple[tuple]:
-        p_, starts, tail, tape = res
-        buf0 = init_state(p_[0]).buf
-
-        def pull(n: int, start: SimState, k0: Array, cts: tuple) -> tuple:
-            def seg(q: tuple, z: Array, buf: Array) -> tuple[Array, Array]:
-                _, _, body = parts(q, True)
-                s = scan_n(body, start.replace(z=z, buf=buf), n)
-                return s.z, s.buf
-
-            _, vjp = jax.vjp(seg, p_, start.z, _buffer_at(buf0, tape, k0))
-            return vjp(cts)
-
-        add = functools.partial(jax.tree.map, jnp.add)
-        d_p = jax.tree.map(jnp.zeros_like, p_)
-        cts = (ct.z, jnp.zeros_like(buf0))
-        if rem:
-            d, *cts = pull(rem, tail, jnp.asarray(n_full * chunk), cts)
-            d_p = add(d_p, d)
-
-        def back(carry: tuple, xs: tuple) -> tuple[tuple, None]:
-            d_p_, cts_ = carry
-            j, start = xs
-            d, *cts_ = pull(chunk, start, j * chunk, tuple(cts_))
-            return (add(d_p_, d), tuple(cts_)), None
-
-        (d_p, cts), _ = jax.lax.scan(back, (d_p, tuple(cts)), (jnp.arange(n_full), starts), reverse=True)
-
-        def first(q: tuple) -> tuple[Array, Array]:
-            s0 = init_state(q[0])
-            return s0.z, s0.buf
-
-        _, vjp0 = jax.vjp(first, p_)
-        (d0,) = vjp0(tuple(cts))
-        return (add(d_p, d0),)
-
-    run.defvjp(run_fwd, run_bwd)
-    return run(p)
-
-
 def simulate_batch_jvp(
-    batch: Scenario, dgains: Any, v_limit: float | Array = 25.0, v_soft: float | Array = 0.5
+    batch: Scenario, dgains: Any, limits: EffortLimits | None = None
 ) -> tuple[Result, Integrals]:
     """Forward-mode derivatives of a stacked batch's integrals along directions in gain space.
 
@@ -745,7 +597,7 @@ def simulate_batch_jvp(
         return jax.vmap(lambda *ts: jax.jvp(f, primals, ts), out_axes=(None, 0))(*tangents)
 
     def setup(g: Any) -> tuple:
-        prep, s0 = prepare(sc.replace(gains=last(g)), v_limit, v_soft, jax.vmap(sc.controller.prepare)(g))
+        prep, s0 = prepare(sc.replace(gains=last(g)), limits, jax.vmap(sc.controller.prepare)(g))
         # aux: the rest of the prepared constants, k, flags and the buffer (the history does not
         # depend on the gains)
         return (prep.sc.gains, prep.a, prep.safe, s0.z), (prep, s0)
@@ -817,13 +669,13 @@ def _prepare(sc: Scenario, dt: float | None, t_final: float | None, batched: boo
 
 
 @functools.partial(jax.jit, static_argnames=("record",))
-def _simulate_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array, v_soft: Array) -> Result:
-    return simulate(sc, record, v_limit, v_soft=v_soft)
+def _simulate_jit(sc: Scenario, record: tuple[str, ...], limits: EffortLimits) -> Result:
+    return simulate(sc, record, limits)
 
 
 @functools.partial(jax.jit, static_argnames=("record", "tile"))
-def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], v_limit: Array, v_soft: Array, tile: int | None) -> Result:
-    return map_tiles(lambda b: simulate_batch(b, record, v_limit, v_soft=v_soft), sc, tile)
+def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], limits: EffortLimits, tile: int | None) -> Result:
+    return map_tiles(lambda b: simulate_batch(b, record, limits), sc, tile)
 
 
 def map_tiles(fn: Any, batch: Scenario, tile: int | None) -> Any:
@@ -845,22 +697,85 @@ def map_tiles(fn: Any, batch: Scenario, tile: int | None) -> Any:
     return jax.tree.map(lambda x: x.reshape((n * tile,) + x.shape[2:])[:nb], out)
 
 
+THREAD_PART = 256  # loops per call when rollout_batch runs calls from several threads
+
+
+def default_workers(devices_per_call: int = 1) -> int:
+    """How many compiled calls to run at once by default: on a CPU backend one per core this process
+    may use (``os.sched_getaffinity``, so ``taskset`` is respected) ÷ the devices each call spans;
+    elsewhere 1.  XLA:CPU runs one compiled call on one core, and calls made from different Python
+    threads run in parallel (JAX releases the GIL while a call runs), so independent calls from
+    ``workers`` threads use the whole CPU without ``XLA_FLAGS`` (benchmarks/RESULTS.md "cores")."""
+    if jax.default_backend() != "cpu":
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(1, int(devices_per_call)))
+
+
+def check_workers(workers: int | None, devices_per_call: int = 1) -> int:
+    """``workers`` (None: :func:`default_workers`); ValueError unless a positive int."""
+    if workers is None:
+        return default_workers(devices_per_call)
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers must be a positive int or None (got {workers!r})")
+    return int(workers)
+
+
+def map_threads(fn: Callable[[Any], Any], items: Iterable[Any], workers: int) -> Iterator[Any]:
+    """``fn(item)`` for each item, in order, with up to ``workers`` calls running at once in threads
+    (``workers`` = 1: in this thread, one after the other).  The results are those of the
+    sequential loop; only the wall time changes.  If the consumer stops (an exception, e.g.
+    KeyboardInterrupt, or ``close``), calls not yet started are cancelled and the running ones
+    are waited for (as a single running call is)."""
+    if workers <= 1:
+        yield from map(fn, items)
+        return
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxdsc")
+    try:
+        it = iter(items)
+        pending = [pool.submit(fn, x) for x in itertools.islice(it, workers)]
+        while pending:
+            out = pending.pop(0).result()
+            pending += [pool.submit(fn, x) for x in itertools.islice(it, 1)]
+            yield out
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def split_batch(batch: Any, parts: int) -> tuple[list[Any], int]:
+    """A stacked pytree (every leaf with leading axis B) in ``parts`` equal contiguous pieces (the
+    last padded with copies of element 0, so every piece has one shape and one compiled program),
+    and B.  :func:`join_batch` undoes it."""
+    nb = jax.tree.leaves(batch)[0].shape[0]
+    size = -(-nb // parts)
+    pad = parts * size - nb
+    full = jax.tree.map(lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) if pad else x,
+                        batch)
+    return [jax.tree.map(lambda x, i=i: x[i * size:(i + 1) * size], full) for i in range(parts)], nb
+
+
+def join_batch(pieces: Sequence[Any], nb: int) -> Any:
+    """The outputs of :func:`split_batch`'s pieces (leading axis = the piece's batch) as one, padding dropped."""
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:nb], *pieces)
+
+
 def rollout(
     sc: Scenario,
     dt: float | None = None,
     t_final: float | None = None,
     record: Sequence[str] = RECORD_FIELDS,
-    v_limit: float = 25.0,
-    v_soft: float = 0.5,
+    limits: EffortLimits | None = None,
 ) -> Result:
     """Validate and run one closed loop (jitted; cached across calls with equal static parts).
 
-    dt, t_final: override the scenario's step (s) and horizon (s); v_limit, v_soft: M and the
-    softness of the effort integrals (see :class:`Integrals`).  Returns :class:`Result`.
+    dt, t_final: override the scenario's step (s) and horizon (s); limits: M and the softness
+    of the effort integrals (:class:`EffortLimits`, default 25 and 0.5).  Returns :class:`Result`.
     """
     sc = _prepare(sc, dt, t_final, batched=False)
-    dtype = sc.x0.dtype
-    return _simulate_jit(sc, tuple(record), jnp.asarray(v_limit, dtype), jnp.asarray(v_soft, dtype))
+    return _simulate_jit(sc, tuple(record), _checked_limits(limits, sc.x0.dtype))
 
 
 def rollout_batch(
@@ -868,19 +783,43 @@ def rollout_batch(
     dt: float | None = None,
     t_final: float | None = None,
     record: Sequence[str] = RECORD_FIELDS,
-    v_limit: float = 25.0,
-    v_soft: float = 0.5,
+    limits: EffortLimits | None = None,
     tile: int | None = None,
+    workers: int | None = None,
 ) -> Result:
-    """Validate once and run a stacked batch (:func:`jaxdsc.stack`) in one jitted batch-last scan.
+    """Validate once and run a stacked batch (:func:`jaxdsc.stack`) as batch-last scans.
 
     Every Result field gains the leading batch axis.  New values of the same shapes reuse the
-    compiled program.  ``tile``: loops simulated together (:func:`map_tiles`; the same numbers
-    for any tile; None, the default: all B at once, which keeps the time per loop-step flat in B up to
-    B = 16384 at least, see benchmarks/RESULTS.md "kernels"); a tile bounds the peak memory to one tile's.
+    compiled program.  ``workers``: calls run at once from as many threads (:func:`map_threads`;
+    None, the default: :func:`default_workers`, every core on a CPU); with more than one the batch is
+    split into equal parts, at least ``workers`` of them and of at most ``THREAD_PART`` loops each.  ``tile``: loops simulated together within a part (:func:`map_tiles`;
+    None, the default: the whole part at once, which keeps the time per loop-step flat in B up to
+    B = 16384 at least, see benchmarks/RESULTS.md "kernels"); a tile bounds the peak memory.  The
+    numbers are the same for any ``workers`` and ``tile``: loops are independent.
     """
     if tile is not None and (isinstance(tile, bool) or not isinstance(tile, int) or tile < 1):
         raise ValueError(f"tile must be a positive int or None (got {tile!r})")
+    workers = check_workers(workers)
     batch = _prepare(batch, dt, t_final, batched=True)
-    dtype = batch.x0.dtype
-    return _simulate_batch_jit(batch, tuple(record), jnp.asarray(v_limit, dtype), jnp.asarray(v_soft, dtype), tile)
+    limits = _checked_limits(limits, batch.x0.dtype)
+    nb = int(batch.x0.shape[0])
+    # with threads, parts of at most THREAD_PART loops: two threads on larger parts ran slower than one
+    # (their working sets share the caches; benchmarks/RESULTS.md "cores")
+    parts = 1 if workers == 1 else min(nb, max(workers, -(-nb // THREAD_PART)))
+    if parts == 1:
+        return _simulate_batch_jit(batch, tuple(record), limits, tile)
+    pieces, nb = split_batch(batch, parts)
+    run = functools.partial(_simulate_batch_jit, record=tuple(record), limits=limits, tile=tile)
+    return join_batch(list(map_threads(run, pieces, workers)), nb)
+
+
+def _checked_limits(limits: EffortLimits | None, dtype: Any) -> EffortLimits:
+    """``limits`` (default :class:`EffortLimits`) as arrays of ``dtype``; ValueError unless M is
+    finite and >= 0 and the softness finite and > 0."""
+    lim = EffortLimits() if limits is None else limits
+    m, s = float(lim.v_limit), float(lim.v_soft)
+    if not (np.isfinite(m) and m >= 0):
+        raise ValueError(f"limits.v_limit must be a finite number >= 0 (got {m!r})")
+    if not (np.isfinite(s) and s > 0):
+        raise ValueError(f"limits.v_soft must be a finite number > 0 (got {s!r})")
+    return EffortLimits(jnp.asarray(m, dtype), jnp.asarray(s, dtype))

@@ -28,11 +28,15 @@ import optax
 
 from . import controllers, fuzzy, sim
 from ._pytree import pytree_dataclass
+from .adjoint import Adjoint, Direct, Forward, Tape
+from .adjoint import check as check_adjoint
 from .controller import Gains
 from .scenario import Scenario, SimConfig, as_float, broadcast
 from .scenario import validate_config as scenario_validate_config
 
 Array = jax.Array
+TAPE = Tape()  # the default adjoint of a gradient
+DIRECT = Direct()
 
 
 @pytree_dataclass
@@ -68,6 +72,11 @@ class CostWeights:
     v_soft: Array = 0.5
     diverged_cost: Array = 1e3
 
+    @property
+    def limits(self) -> sim.EffortLimits:
+        """The part of the weights the loop itself needs (M and the softness s)."""
+        return sim.EffortLimits(self.v_limit, self.v_soft)
+
 
 COST_TERMS = ("track", "late", "effort", "chatter", "sat", "peak")  # the keys of cost_terms
 
@@ -90,17 +99,17 @@ def tracking_cost(
     sc: Scenario,
     gains: Gains | None = None,
     weights: CostWeights | None = None,
-    checkpoint: bool | str = True,
+    adjoint: Adjoint = TAPE,
 ) -> tuple[Array, dict[str, Array]]:
     """Cost J of one closed loop (pure; use under jit/grad/vmap).  Returns (J, aux) with the
     terms, ``diverged`` and ``rms_z1``.  A diverged loop costs ``diverged_cost`` (finite,
     constant: its gradient is zero) — see :func:`batch_value_and_grad` for the masking.
-    ``checkpoint``: the reverse-mode scheme (see :func:`jaxdsc.sim.simulate`)."""
+    ``adjoint``: how the scan is differentiated (:mod:`jaxdsc.adjoint`; default ``Tape()``)."""
     w = weights if weights is not None else CostWeights()
     w = as_float(w)
     if gains is not None:
         sc = sc.replace(gains=gains)
-    res = sim.simulate(sc, record=(), v_limit=w.v_limit, checkpoint=checkpoint, v_soft=w.v_soft)
+    res = sim.simulate(sc, record=(), limits=w.limits, adjoint=adjoint)
     return loop_cost(res, w, sc.config)
 
 
@@ -108,20 +117,17 @@ def batch_tracking_cost(
     batch: Scenario,
     gains: Gains | None = None,
     weights: CostWeights | None = None,
-    checkpoint: bool | str = True,
-    levels: int = 3,
-    chunk: int = sim.TAPE_CHUNK,
+    adjoint: Adjoint = TAPE,
 ) -> tuple[Array, dict[str, Array]]:
     """:func:`tracking_cost` of every closed loop of a stacked batch (leading axis B) in one
     batch-last scan (:func:`jaxdsc.sim.simulate_batch`): the same numbers as
     ``jax.vmap(tracking_cost)``, faster, and with reverse mode through the ring buffer's custom
-    VJP.  ``gains``: stacked (B, ...) gains or None (the batch's own); ``checkpoint``, ``levels``,
-    ``chunk``: the reverse-mode scheme (see :func:`jaxdsc.sim.simulate`).  Returns (J (B,), aux)."""
+    VJP.  ``gains``: stacked (B, ...) gains or None (the batch's own); ``adjoint``: as
+    :func:`tracking_cost`.  Returns (J (B,), aux)."""
     w = as_float(weights if weights is not None else CostWeights())
     if gains is not None:
         batch = batch.replace(gains=gains)
-    res = sim.simulate_batch(batch, record=(), v_limit=w.v_limit, checkpoint=checkpoint, levels=levels,
-                               v_soft=w.v_soft, chunk=chunk)
+    res = sim.simulate_batch(batch, record=(), limits=w.limits, adjoint=adjoint)
     return loop_cost(res, w, batch.config)
 
 
@@ -356,20 +362,19 @@ OBJECTIVES = ("mean", "log", "unit")
 @functools.lru_cache(maxsize=32)
 def batch_value_and_grad(
     space: GainSpace,
-    mode: str = "reverse",
+    adjoint: Adjoint = TAPE,
     objective: str = "mean",
     micro_batch: int | None = None,
-    levels: int = 3,
-    scheme: str = "tape",
-    chunk: int = sim.TAPE_CHUNK,
 ) -> Callable[[dict[str, Array], Scenario, CostWeights], tuple[Array, dict[str, Array], dict[str, Array]]]:
     """A jitted ``f(u, batch, weights) -> (mean J, mean grad wrt u, per-sample aux)``.
 
     Each sample's value and gradient is computed on its own (vmap of value_and_grad), and a
     diverged or non-finite sample contributes its constant cost and a zero gradient.
-    mode: 'reverse' (through the ring buffer's custom VJP; time checkpointing by ``scheme``) or 'forward'
-    (one batch-last pass carrying one tangent per scalar gain: memory flat in the horizon, time
-    ~ proportional to the number of tuned scalars; for a few gains).
+    adjoint: how the gradient is taken (:mod:`jaxdsc.adjoint`): ``Tape(chunk)`` (the default) or
+    ``Nested(levels)``, reverse mode through the ring buffer's custom VJP (see those for time and
+    memory), ``Direct()`` (plain reverse mode, memory ∝ steps × buffer), or ``Forward()`` (one
+    batch-last pass carrying one tangent per tuned scalar: memory flat in the horizon, time ~
+    proportional to the number of tuned scalars; for a few gains).
     objective: 'mean' — the gradient of mean J; 'log' — the gradient of mean log J (each
     sample's gradient divided by its J), which keeps one badly-behaved plant whose J is 100×
     the others' from dictating the step; 'unit' — the mean of the per-sample gradients each
@@ -377,16 +382,8 @@ def batch_value_and_grad(
     directions are averaged).  The returned value is mean J in every case.
     micro_batch: evaluate the batch in sequential slices of this many samples (gradient
     accumulation): peak memory is that of one slice, the result is the same.  None: all at once.
-    scheme: how reverse mode stores the trajectory: 'tape' (default; a tape of the node samples
-    and the small carry every ``chunk`` steps, one recomputation, memory ~ T × S + chunk
-    steps of residuals per sample) or 'nested' (``levels``-deep nested checkpointing, memory
-    ~ levels T^(1/levels) buffer-sized carries per sample, ``levels`` recomputations).  See
-    :func:`jaxdsc.sim.simulate`.
     """
-    if scheme not in ("tape", "nested"):
-        raise ValueError(f"scheme must be 'tape' or 'nested' (got {scheme!r})")
-    if mode not in ("reverse", "forward"):
-        raise ValueError(f"mode must be 'reverse' or 'forward' (got {mode!r})")
+    check_adjoint(adjoint)
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES} (got {objective!r})")
     if micro_batch is not None and micro_batch < 1:
@@ -394,14 +391,14 @@ def batch_value_and_grad(
 
     def per_sample(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict, dict]:
         """(J (B,), aux, per-sample gradients (B, ...)) of one (micro-)batch."""
-        if mode == "reverse":
+        if not isinstance(adjoint, Forward):
             # batch-last scan; each sample gets its own copy of u, so d(sum J)/d(u_b) = dJ_b/du
             nb = batch.x0.shape[0]
             ub = broadcast(u, nb)
 
             def total(ub: dict[str, Array]) -> tuple[Array, tuple[Array, dict]]:
                 g = jax.vmap(space.to_gains)(ub, batch.gains)
-                j, aux = batch_tracking_cost(batch, g, w, checkpoint=scheme, levels=levels, chunk=chunk)
+                j, aux = batch_tracking_cost(batch, g, w, adjoint)
                 return jnp.sum(j), (j, aux)
 
             grad, (j, aux) = jax.grad(total, has_aux=True)(ub)
@@ -420,7 +417,7 @@ def batch_value_and_grad(
         eye = jnp.eye(flat.shape[0], dtype=flat.dtype)
         g, dg = jax.vmap(lambda e: jax.jvp(gains_of, (fb,), (jnp.broadcast_to(e, fb.shape),)),
                          out_axes=(None, 0))(eye)
-        res, dint = sim.simulate_batch_jvp(batch.replace(gains=g), dg, w.v_limit, w.v_soft)
+        res, dint = sim.simulate_batch_jvp(batch.replace(gains=g), dg, w.limits)
         j, aux = loop_cost(res, w, batch.config)
         dj = jax.vmap(lambda d: jax.jvp(lambda it: loop_cost(res.replace(integrals=it), w, batch.config)[0],
                                         (res.integrals,), (d,))[1])(dint)  # (P, B)
@@ -454,7 +451,7 @@ def batch_cost(space: GainSpace) -> Callable[[dict[str, Array], Scenario, CostWe
 
     def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array]]:
         g = jax.vmap(space.to_gains, in_axes=(None, 0))(u, batch.gains)
-        j, aux = batch_tracking_cost(batch, g, w, checkpoint=False)
+        j, aux = batch_tracking_cost(batch, g, w, DIRECT)
         return jnp.mean(j), dict(aux, cost=j)
 
     return jax.jit(f)
@@ -472,11 +469,25 @@ def population_cost(space: GainSpace) -> Callable[[dict[str, Array], Scenario, C
         big = jax.tree.map(lambda x: jnp.broadcast_to(x[None], (p,) + x.shape).reshape((p * nb,) + x.shape[1:]),
                            batch)
         ub = jax.tree.map(lambda v: jnp.repeat(v, nb, axis=0), U)
-        j, aux = batch_tracking_cost(big, jax.vmap(space.to_gains)(ub, big.gains), w, checkpoint=False)
+        j, aux = batch_tracking_cost(big, jax.vmap(space.to_gains)(ub, big.gains), w, DIRECT)
         aux = jax.tree.map(lambda x: x.reshape((p, nb) + x.shape[1:]), dict(aux, cost=j))
         return jnp.mean(aux["cost"], axis=1), aux
 
     return jax.jit(f)
+
+
+def evaluate_population(space: GainSpace, U: dict[str, Array], batch: Scenario, w: CostWeights,
+                        workers: int | None = None) -> tuple[Array, dict[str, Array]]:
+    """:func:`population_cost` of P candidates, split by candidate into ``workers`` equal parts run
+    at once from as many threads (:func:`jaxdsc.sim.map_threads`; None: every core on a CPU).  The
+    numbers are those of one call (each candidate's loops are the same; tests/test_methods.py)."""
+    f = population_cost(space)
+    p = jax.tree.leaves(U)[0].shape[0]
+    parts = min(sim.check_workers(workers), p)
+    if parts == 1:
+        return f(U, batch, w)
+    pieces, _ = sim.split_batch(U, parts)
+    return sim.join_batch(list(sim.map_threads(lambda c: f(c, batch, w), pieces, parts)), p)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -558,7 +569,7 @@ class _JittedStep:
 class Gradient(_JittedStep):
     """A first-order optax method on the batch gradient (:func:`batch_value_and_grad`): one
     value-and-gradient of the batch per iteration.  ``opt``: any optax transformation (default
-    :func:`make_optimizer`: Adam, global clip, warmup-cosine); ``mode``, ``objective``: see
+    :func:`make_optimizer`: Adam, global clip, warmup-cosine); ``adjoint``, ``objective``: see
     :func:`batch_value_and_grad`.  The gradient may be taken on a *surrogate* of the training
     problem: ``horizon``, a truncated window (s) over the first ``horizon`` seconds of every loop
     (cheaper, and fewer kinks), and ``smooth_vdot`` / ``smooth_chat``, smoothing widths of the
@@ -567,7 +578,7 @@ class Gradient(_JittedStep):
     from one extra forward pass per iteration."""
 
     opt: optax.GradientTransformation = dataclasses.field(default_factory=make_optimizer)
-    mode: str = "reverse"
+    adjoint: Adjoint = TAPE
     objective: str = "mean"
     horizon: float | None = None
     smooth_vdot: float = 0.0
@@ -616,7 +627,7 @@ class Gradient(_JittedStep):
 
 @functools.lru_cache(maxsize=16)
 def _gradient_step(space: GainSpace, method: Gradient) -> Callable:
-    vg = batch_value_and_grad(space, method.mode, method.objective)
+    vg = batch_value_and_grad(space, method.adjoint, method.objective)
 
     def f(u: dict, opt_state: Any, train: Scenario, w: CostWeights) -> tuple:
         j, grad, aux = vg(u, method.surrogate(train), w)
@@ -644,7 +655,7 @@ def _restore_leaves(template: Any, leaves: Any) -> Any:
 @functools.lru_cache(maxsize=16)
 def _lbfgs_step(space: GainSpace, method: LBFGS) -> Callable:
     objective, opt = method.objective, method.opt
-    vg = batch_value_and_grad(space, method.mode, "log" if objective == "log" else "mean")
+    vg = batch_value_and_grad(space, method.adjoint, "log" if objective == "log" else "mean")
     cost = batch_cost(space)
 
     def value(j: Array) -> Array:  # the objective L-BFGS minimises, from the per-sample costs
@@ -670,7 +681,7 @@ class LBFGS(_JittedStep):
     linesearch_steps: int = 12
     max_step: float = 1.0
     objective: str = "log"
-    mode: str = "reverse"
+    adjoint: Adjoint = TAPE
     name: str = "lbfgs"
 
     def __post_init__(self) -> None:
@@ -716,13 +727,15 @@ class CMAES:
     """CMA-ES (Hansen's reference implementation, the ``cma`` package) in the unconstrained
     coordinates u.  Each iteration asks for a population of ``popsize`` designs (default
     4 + 3 ln d), evaluates them together as one batch-last scan of popsize × B closed loops
-    (:func:`population_cost`), and tells their mean batch costs.  The first iteration evaluates
-    the start.  ``sigma0``: initial step size in u; ``seed``: its random stream."""
+    (:func:`population_cost`, in ``workers`` parts at once: :func:`evaluate_population`), and
+    tells their mean batch costs.  The first iteration evaluates the start.  ``sigma0``: initial
+    step size in u; ``seed``: its random stream; ``workers`` changes the wall time only."""
 
     sigma0: float = 0.5
     popsize: int | None = None
     seed: int = 0
     name: str = "cmaes"
+    workers: int | None = None
 
     def init(self, u: dict[str, Array]) -> Any:
         import cma
@@ -735,7 +748,7 @@ class CMAES:
 
     def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
         lam = opt_state["es"].popsize
-        jax.block_until_ready(population_cost(space)(broadcast(u, lam), train, w))
+        jax.block_until_ready(evaluate_population(space, broadcast(u, lam), train, w, self.workers))
         jax.block_until_ready(batch_cost(space)(u, train, w))
 
     def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
@@ -746,7 +759,7 @@ class CMAES:
         _, unravel = _flat(u)
         xs = es.ask()
         cand = jax.tree.map(lambda *v: jnp.stack(v), *[unravel(x) for x in xs])
-        jm, aux = population_cost(space)(cand, train, w)
+        jm, aux = evaluate_population(space, cand, train, w, self.workers)
         jm = np.asarray(jm, np.float64)
         es.tell(xs, jm.tolist())
         b = int(np.argmin(jm))
@@ -818,7 +831,7 @@ METHODS = ("adam", "lbfgs", "cmaes", "random")
 
 def make_method(name: str, **kw: Any) -> Any:
     """A method object by its CLI name: 'adam' (:class:`Gradient` with :func:`make_optimizer`;
-    keywords lr, iters, clip, mode, objective), 'lbfgs' (:class:`LBFGS`), 'cmaes' (:class:`CMAES`),
+    keywords lr, iters, clip, adjoint, objective), 'lbfgs' (:class:`LBFGS`), 'cmaes' (:class:`CMAES`),
     'random' (:class:`OnePlusOneES`)."""
     if name == "adam":
         opt = make_optimizer(kw.pop("lr", 0.1), kw.pop("iters", 100), kw.pop("clip", 1.0))
@@ -829,11 +842,15 @@ def make_method(name: str, **kw: Any) -> Any:
     return cls(**kw)
 
 
-def _as_method(method: Any, opt: Any, mode: str, objective: str) -> Any:
+def _as_method(method: Any) -> Any:
+    """A method object from a method object, its name, an optax transformation (:class:`Gradient`
+    with it) or None (the default :class:`Gradient`)."""
     if method is None:
-        return Gradient(opt=opt if opt is not None else make_optimizer(), mode=mode, objective=objective)
+        return Gradient()
     if isinstance(method, str):
         return make_method(method)
+    if isinstance(method, optax.GradientTransformation):
+        return Gradient(opt=method)
     return method
 
 
@@ -843,13 +860,11 @@ def start_point(space: GainSpace, sc: Scenario | Gains) -> dict[str, Array]:
     return space.to_unconstrained(as_float(g))
 
 
-def init_state(space: GainSpace, start: Scenario | Gains, opt: Any = None) -> TuneState:
-    """The state before the first iteration.  ``start``: the starting design (a scenario, whose
-    gains are made explicit for ``space``, or gains); ``opt``: a method object (:class:`Gradient`,
-    :class:`LBFGS`, :class:`CMAES`, :class:`OnePlusOneES`), an optax transformation (= Gradient
-    with it) or None (the default Gradient)."""
+def init(space: GainSpace, start: Scenario | Gains, method: Any = None) -> TuneState:
+    """The tuning state before the first iteration.  ``start``: the starting design (a scenario,
+    whose gains are made explicit for ``space``, or gains); ``method``: as in :func:`optimize`."""
     u = start_point(space, start)
-    m = opt if hasattr(opt, "step") else _as_method(None, opt, "reverse", "mean")
+    m = _as_method(method)
     return TuneState(it=0, u=u, opt_state=m.init(u), best_u=u, best_cost=float("inf"), stale=0, history=[])
 
 
@@ -858,21 +873,19 @@ def optimize(
     train: Scenario,
     weights: CostWeights,
     iters: int,
-    opt: optax.GradientTransformation | None = None,
+    method: Any = None,
     state: TuneState | None = None,
     patience: int = 20,
-    mode: str = "reverse",
     callback: Callable[[TuneState, dict[str, float]], None] | None = None,
-    objective: str = "mean",
     *,
-    method: Any = None,
     budget_s: float | None = None,
 ) -> TuneState:
-    """Run (or continue) the optimisation from ``state`` up to ``iters`` iterations.
+    """Run (or continue) the optimisation from ``state`` (None: :func:`init` at the batch's first
+    design) up to ``iters`` iterations.
 
     method: a method object (:class:`Gradient`, :class:`LBFGS`, :class:`CMAES`,
-    :class:`OnePlusOneES`) or its name (:func:`make_method`); None: :class:`Gradient` with
-    ``opt`` (default :func:`make_optimizer`), ``mode`` and ``objective``.
+    :class:`OnePlusOneES`), its name (:func:`make_method`), an optax transformation
+    (:class:`Gradient` with it) or None (the default :class:`Gradient`).
     budget_s: stop once the wall time spent in iterations (``state.wall_s``, summed over resumed
     sessions) reaches this many seconds.  Compilation is excluded: before the first timed
     iteration of a call each program is compiled and run once, and that time goes to
@@ -882,11 +895,11 @@ def optimize(
     best_cost, wall_s, sims.  Deterministic: the same inputs give the same iterates (so a
     resumed run ends identically).
     """
-    m = _as_method(method, opt, mode, objective)
+    m = _as_method(method)
     space.check(train)
     train = space.explicit(train)
     if state is None:
-        state = init_state(space, jax.tree.map(lambda x: x[0], train), m)
+        state = init(space, jax.tree.map(lambda x: x[0], train), m)
 
     def more(st: TuneState) -> bool:
         return st.it < iters and st.stale < patience and (budget_s is None or st.wall_s < budget_s)
@@ -955,7 +968,7 @@ def one_plus_one_es(
     """:class:`OnePlusOneES` for ``n_evals`` batch-cost evaluations (each simulates the whole
     training batch, like one gradient iteration's forward pass; the first is the start ``base``).
     Returns (best u, best cost after each evaluation)."""
-    st = optimize(space, train, weights, n_evals, state=init_state(space, base, OnePlusOneES(scale, seed, population)),
+    st = optimize(space, train, weights, n_evals, state=init(space, base, OnePlusOneES(scale, seed, population)),
                   patience=n_evals + 1, method=OnePlusOneES(scale, seed, population))
     return st.best_u, [r["best_cost"] for r in st.history]
 

@@ -13,7 +13,7 @@ LAYERS = {
     1: ("fuzzy", "hysteresis", "delay", "plants", "reference", "observer", "controller", "backstepping", "pid",
         "controllers"),
     2: ("scenario", "presets"),
-    3: ("sim", "openloop"),
+    3: ("adjoint", "sim", "openloop"),
     4: ("tune", "montecarlo", "metrics", "stats", "plotting", "runs"),
     5: ("__main__",),
 }

@@ -190,7 +190,7 @@ def test_grad_matches_central_differences_float64(c, names):
         w = scenario.as_float(tune.CostWeights())
 
         def f(u):
-            return tune.tracking_cost(sc, space.to_gains(u, sc.gains), w, checkpoint=True)[0]
+            return tune.tracking_cost(sc, space.to_gains(u, sc.gains), w, jaxdsc.Tape())[0]
 
         u0 = space.to_unconstrained(sc.gains)
         g = jax.jit(jax.grad(f))(u0)

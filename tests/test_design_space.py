@@ -114,7 +114,7 @@ def test_forward_equals_reverse_on_the_rule_base_float64():
         us = tune.start_point(shared, jax.tree.map(lambda x: x[0], batch))
         sb = shared.explicit(batch)
         _, gr, _ = tune.batch_value_and_grad(shared)(us, sb, w)
-        _, gf, _ = tune.batch_value_and_grad(shared, "forward")(us, sb, w)
+        _, gf, _ = tune.batch_value_and_grad(shared, jaxdsc.Forward())(us, sb, w)
         for k in us:
             assert np.any(np.asarray(gr[k]) != 0)
             np.testing.assert_allclose(np.asarray(gf[k]), np.asarray(gr[k]), rtol=1e-7, atol=1e-10)

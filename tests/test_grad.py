@@ -29,10 +29,10 @@ def test_grad_matches_central_differences_float64():
         # every term active (the peak too: max|v| = 45 > M); the peak weight is kept small so that
         # J stays O(10) and the differences' rounding (~1e-16 J/eps) stays far below small gradients
         w = scenario.as_float(tune.CostWeights(v_limit=20.0, peak=0.01))
-        assert float(tune.tracking_cost(sc, weights=w, checkpoint=False)[1]["peak"]) > 1.0
+        assert float(tune.tracking_cost(sc, weights=w, adjoint=jaxdsc.Direct())[1]["peak"]) > 1.0
 
         def f(u):
-            return tune.tracking_cost(sc, space.to_gains(u, sc.gains), w, checkpoint=True)[0]
+            return tune.tracking_cost(sc, space.to_gains(u, sc.gains), w, jaxdsc.Tape())[0]
 
         u0 = space.to_unconstrained(sc.gains)
         g = jax.jit(jax.grad(f))(u0)
@@ -76,7 +76,7 @@ def test_grad_of_vmap_equals_vmap_of_grad_and_forward_mode():
 
         g1 = jax.jit(jax.grad(mean_cost))(u)
         jr, g2, ar = tune.batch_value_and_grad(space)(u, batch, w)
-        jf, g3, af = tune.batch_value_and_grad(space, "forward")(u, batch, w)
+        jf, g3, af = tune.batch_value_and_grad(space, jaxdsc.Forward())(u, batch, w)
         np.testing.assert_allclose(np.asarray(ar["cost"]), np.asarray(af["cost"]), rtol=1e-12)
         assert float(jr) == pytest.approx(float(jf), rel=1e-12)
         for k in u:

@@ -26,7 +26,7 @@ def _problem():
 
 METHODS = {
     "adam": lambda: tune.make_method("adam", lr=0.05, iters=6),
-    "lbfgs": lambda: tune.make_method("lbfgs", objective="mean", linesearch_steps=4, mode="forward"),
+    "lbfgs": lambda: tune.make_method("lbfgs", objective="mean", linesearch_steps=4, adjoint=jaxdsc.Forward()),
     "cmaes": lambda: tune.make_method("cmaes", sigma0=0.3, popsize=4, seed=3),
     "random": lambda: tune.make_method("random", scale=0.3, seed=3),
 }
@@ -44,7 +44,7 @@ def test_method_improves_and_resume_equals_uninterrupted(name):
     sc, train, w = _problem()
     space = SPACES.get(name, SPACE)
     m = METHODS[name]()
-    full = tune.optimize(space, train, w, 6, state=tune.init_state(space, sc, m), patience=100, method=m)
+    full = tune.optimize(space, train, w, 6, state=tune.init(space, sc, m), patience=100, method=m)
     costs = [r["cost"] for r in full.history]
     assert len(costs) == 6 and all(np.isfinite(costs))
     assert full.best_cost < costs[0]  # something better than the start was found
@@ -56,7 +56,7 @@ def test_method_improves_and_resume_equals_uninterrupted(name):
     assert float(tune.batch_cost(space)(full.best_u, space.explicit(train), w)[0]) == pytest.approx(full.best_cost,
                                                                                                    rel=1e-5)
     # interrupted after 3 iterations, saved, restored in a "new process" (pickle), continued
-    half = tune.optimize(space, train, w, 3, state=tune.init_state(space, sc, m), patience=100, method=m)
+    half = tune.optimize(space, train, w, 3, state=tune.init(space, sc, m), patience=100, method=m)
     blob = pickle.dumps(tune.state_to_payload(half, m))
     m2 = METHODS[name]()
     resumed = tune.optimize(space, train, w, 6, state=tune.state_from_payload(pickle.loads(blob), m2),
@@ -70,7 +70,7 @@ def test_method_improves_and_resume_equals_uninterrupted(name):
 def test_budget_stops_and_excludes_compilation():
     sc, train, w = _problem()
     m = tune.make_method("random", seed=0)
-    st = tune.optimize(SPACE, train, w, 1000, state=tune.init_state(SPACE, sc, m), method=m, budget_s=1e-9)
+    st = tune.optimize(SPACE, train, w, 1000, state=tune.init(SPACE, sc, m), method=m, budget_s=1e-9)
     assert st.it == 1  # the budget is checked before each iteration
     st2 = tune.optimize(SPACE, train, w, 10**6, state=st, method=m, budget_s=st.wall_s + 0.5, patience=10**6)
     assert st2.it > 1 and 0.5 <= st2.wall_s - st.wall_s < 0.5 + 5 * max(r["wall_s"] for r in st2.history[:2])
@@ -88,6 +88,12 @@ def test_population_cost_equals_batch_cost_per_candidate():
     assert aux["cost"].shape == (3, 2)
     for i, u in enumerate(cands):
         assert float(jp[i]) == pytest.approx(float(tune.batch_cost(SPACE)(u, train, w)[0]), rel=1e-5)
+    # split over threads by candidate (2 + 1, padded to 2 + 2): the same numbers, bit for bit
+    for workers in (1, 2, 5):
+        jt, auxt = tune.evaluate_population(SPACE, U, train, w, workers)
+        np.testing.assert_array_equal(np.asarray(jt), np.asarray(jp))
+        for k in aux:
+            np.testing.assert_array_equal(np.asarray(auxt[k]), np.asarray(aux[k]), err_msg=k)
 
 
 @SLOW

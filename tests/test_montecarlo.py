@@ -17,6 +17,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -59,7 +60,7 @@ def shard_proc():
 
 @pytest.fixture(scope="module")
 def base(sc, shard_proc):
-    return mc.run(sc, None, UNC, n=12, chunk=8, seed=3, **KW)
+    return mc.run(sc, None, UNC, n=12, chunk=8, seed=3, workers=2, **KW)  # both chunks at once, from two threads
 
 
 def _assert_same_study(a: mc.Study, b: mc.Study) -> None:
@@ -82,7 +83,7 @@ def _assert_same_study(a: mc.Study, b: mc.Study) -> None:
 
 def test_same_seed_identical_and_no_recompilation(sc, base):
     size = mc.run_chunk._cache_size()
-    again = mc.run(sc, None, UNC, n=12, chunk=8, seed=3, **KW)
+    again = mc.run(sc, None, UNC, n=12, chunk=8, seed=3, workers=1, **KW)  # one chunk after the other
     _assert_same_study(base, again)
     # 3 chunks, the last padded: still the one compiled program, and the first 12 samples agree
     longer = mc.run(sc, None, UNC, n=20, chunk=8, seed=3, **KW)
@@ -119,7 +120,7 @@ def test_resume_from_saved_state_equals_uninterrupted(sc, base):
 
     def on_chunk(done, st):
         buf = io.BytesIO()
-        np.savez(buf, **st)
+        np.savez(buf, **st.to_arrays())
         saved["bytes"] = buf.getvalue()
         raise Stop
 
@@ -132,6 +133,102 @@ def test_resume_from_saved_state_equals_uninterrupted(sc, base):
     _assert_same_study(base, resumed)
     with pytest.raises(ValueError, match="different settings"):
         mc.run(sc, None, UNC, n=12, chunk=8, seed=5, state=state, **KW)
+
+
+def test_resume_from_a_held_state_and_from_a_file(sc, base, tmp_path):
+    """A StudyState handed to on_chunk stays what it was while the study goes on (merge is pure), so
+    resuming from it, or from its file (save / load), ends exactly like the uninterrupted study."""
+    held = []
+    full = mc.run(sc, None, UNC, n=12, chunk=8, seed=3, on_chunk=lambda done, st: held.append(st), **KW)
+    _assert_same_study(base, full)
+    assert [st.next_chunk for st in held] == [1, 2] and full.state is held[-1]
+    first = {k: np.array(v) for k, v in held[0].to_arrays().items()}
+    mc.save(held[0], tmp_path / "state.npz")
+    again = mc.run(sc, None, UNC, n=12, chunk=8, seed=3, state=held[0], **KW)  # a branch off held[0]
+    _assert_same_study(base, again)
+    _assert_same_arrays(first, held[0].to_arrays())  # neither run changed it
+    _assert_same_study(base, mc.run(sc, None, UNC, n=12, chunk=8, seed=3, state=mc.load(tmp_path / "state.npz"), **KW))
+    # save -> load of a finished state: the same arrays, and nothing left to run
+    mc.save(full.state, tmp_path / "full.npz")
+    loaded = mc.load(tmp_path / "full.npz")
+    _assert_same_arrays(full.state.to_arrays(), loaded.to_arrays())
+    _assert_same_study(base, mc.run(sc, None, UNC, n=12, chunk=8, seed=3, state=loaded, **KW))
+
+
+def _assert_same_arrays(a, b):
+    assert list(a) == list(b)
+    for k in a:
+        assert np.asarray(a[k]).dtype == np.asarray(b[k]).dtype, k
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def _synthetic_outputs(plan, rows, seed=0):
+    """Outputs of ``rows`` samples for every design of ``plan`` (random numbers; sample 3 diverged with a NaN)."""
+    rng = np.random.default_rng(seed)
+    metrics, records = {}, {}
+    for lab in plan.labels:
+        m = {k: rng.random(rows).astype(np.float32) for k in mc.METRICS}
+        m["diverged"] = rng.random(rows) < 0.2
+        m["diverged"][3], m["rms_z1_late"][3] = True, np.nan
+        metrics[lab] = m
+        records[lab] = {"t": np.tile(np.linspace(0, 1, 5, dtype=np.float32), (rows, 1)),
+                        "z1": rng.random((rows, 5)).astype(np.float32), "v": rng.random((rows, 5)).astype(np.float32)}
+    return mc.Outputs(metrics, records, {p: rng.random((rows, 2)) for p in plan.paths})
+
+
+def _rows(out, lo, hi):
+    """Samples lo .. hi - 1 of ``out`` (a call of fewer chunks)."""
+    return jax.tree.map(lambda x: x[lo:hi], out)
+
+
+def test_merge_in_one_go_equals_chunk_by_chunk():
+    """Merging a call of several chunks at once gives the same state and Study as merging them one by
+    one or in other groups, and no merge changes a state it was given."""
+    plan = mc.StudyPlan(("a", "b"), n=10, seed=0, chunk=4, record=("t", "z1"), record_all=("z1",), keep_worst=3,
+                        keep_random=4, return_params=True, paths=("x0", "params.hysteresis.c"), key="k", parts="{}")
+    out = _synthetic_outputs(plan, plan.n_chunks * plan.chunk)
+    one = mc.merge(mc.init(plan), 0, out, plan)
+    states, snaps = [mc.init(plan)], []
+    for ci in range(plan.n_chunks):
+        states.append(mc.merge(states[-1], ci, _rows(out, ci * 4, (ci + 1) * 4), plan))
+        snaps.append({k: np.array(v) for k, v in states[-1].to_arrays().items()})
+    grouped = mc.merge(mc.merge(mc.init(plan), 0, _rows(out, 0, 8), plan), 2, _rows(out, 8, 12), plan)
+    for other in (states[-1], grouped):
+        _assert_same_arrays(one.to_arrays(), other.to_arrays())
+        _assert_same_study(mc.to_study(one, plan), mc.to_study(other, plan))
+    for st, snap in zip(states[1:], snaps, strict=True):  # every earlier state as it was
+        _assert_same_arrays(snap, st.to_arrays())
+    assert not one.metrics["a"]["rms_z1"].flags.writeable
+    study = mc.to_study(one, plan)
+    np.testing.assert_array_equal(study.metrics["b"]["max_v"], out.metrics["b"]["max_v"][:10])
+    np.testing.assert_array_equal(study.params["x0"], out.params["x0"][:10])
+    assert [i for i, _ in study.kept["a"]["random"]] == list(one.random_ids) and len(one.random_ids) == 4
+    score = np.where(out.metrics["a"]["diverged"][:10], np.inf,
+                     np.nan_to_num(out.metrics["a"]["rms_z1_late"][:10].astype(np.float64), nan=np.inf))
+    assert [i for _, i, _ in study.kept["a"]["worst"]] == list(np.lexsort((np.arange(10), -score))[:3])
+    with pytest.raises(ValueError, match="does not follow a state with next_chunk 1"):
+        mc.merge(states[1], 2, _rows(out, 8, 12), plan)
+    with pytest.raises(ValueError, match="holds 1 of the study's 3 chunk"):
+        mc.to_study(states[1], plan)
+
+
+def _old_flat_checkpoint(path):
+    """A checkpoint as jaxdsc wrote it before StudyState (one flat dict of arrays)."""
+    np.savez(path, study_key=np.array("0" * 64), study_parts=np.array("{}"), next_chunk=np.array(1, np.int64),
+             random_ids=np.arange(2, dtype=np.int64), **{"metrics/paper/rms_z1": np.zeros(4, np.float32)})
+
+
+def test_old_flat_checkpoint_refused(sc, tmp_path):
+    _old_flat_checkpoint(tmp_path / "checkpoint.npz")
+    with pytest.raises(ValueError, match=r"checkpoint.npz was written by an older jaxdsc \(flat format\)"):
+        mc.load(tmp_path / "checkpoint.npz")
+    with np.load(tmp_path / "checkpoint.npz") as z:
+        flat = {k: z[k] for k in z.files}
+    with pytest.raises(ValueError, match=r"state was written by an older jaxdsc \(flat format\).*afresh"):
+        mc.run(sc, None, UNC, n=12, chunk=8, seed=3, state=flat, **KW)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="cannot read"):
+        mc.load(tmp_path / "bad.npz")
 
 
 def test_sampled_params(sc, base):
@@ -239,6 +336,7 @@ def test_chunk_check_catches_bad_samples(sc):
 
 def test_bad_run_arguments(sc):
     for kw, match in [({"n": 0}, "n must be"), ({"chunk": 0}, "chunk must be"), ({"seed": -1}, "seed must be"),
+                      ({"workers": 0}, "workers must be"),
                       ({"keep_worst": -1}, "keep_worst"), ({"record": ("nope",), "keep_worst": 1}, "record field")]:
         args = {"n": 4, "chunk": 4, **kw}
         with pytest.raises(ValueError, match=match):
@@ -323,7 +421,7 @@ SHARD_SCRIPT = textwrap.dedent(
         pass
     saved = {}
     def stop(done, st):
-        saved.update({k: np.array(v) for k, v in st.items()})
+        saved.update({k: np.array(v) for k, v in st.to_arrays().items()})
         raise Stop
     try:
         mc.run(sc, None, unc, shard=True, on_chunk=stop, **kw)
@@ -504,6 +602,22 @@ def test_cli_refused_resume_names_the_setting(tmp_path, capsys):
     assert cli.main([*common, "--seed", "4", "--resume"]) == 2
     err = capsys.readouterr().err
     assert "seed: checkpoint 3, now 4" in err and "--force" in err
+
+
+def test_cli_refuses_an_old_flat_checkpoint(tmp_path, capsys):
+    """--resume on a checkpoint of an older jaxdsc (flat format) stops with a clear message and leaves it;
+    --force starts afresh."""
+    cli = _cli()
+    out = tmp_path / "o"
+    out.mkdir()
+    _old_flat_checkpoint(out / "checkpoint.npz")
+    before = (out / "checkpoint.npz").read_bytes()
+    assert cli.main([*TINY_STUDY, "--out", str(out), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "checkpoint.npz was written by an older jaxdsc (flat format)" in err and "--force" in err
+    assert (out / "checkpoint.npz").read_bytes() == before and not (out / "summary.json").exists()
+    assert cli.main([*TINY_STUDY, "--out", str(out), "--force"]) == 0
+    assert mc.load(out / "checkpoint.npz").next_chunk == 1 and (out / "summary.json").exists()
 
 
 def test_cli_gains_file_messages(tmp_path, capsys):

@@ -117,13 +117,55 @@ def test_tiles_give_the_same_numbers():
     scan over the whole batch, bit for bit; a bad tile is refused before tracing."""
     base = jaxdsc.presets.yue2017(t_final=0.05)
     batch = jaxdsc.stack([base.replace(x0=jnp.array([0.002 * i, 0.0])) for i in range(5)])
-    whole = jaxdsc.rollout_batch(batch, record=("y", "v"))
-    tiled = jaxdsc.rollout_batch(batch, record=("y", "v"), tile=2)
+    whole = jaxdsc.rollout_batch(batch, record=("y", "v"), workers=1)
+    tiled = jaxdsc.rollout_batch(batch, record=("y", "v"), tile=2, workers=1)
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(tiled), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for bad in (0, -3, 1.5, True):
         with pytest.raises(ValueError, match="tile"):
             jaxdsc.rollout_batch(batch, tile=bad)
+
+
+def test_workers_give_the_same_numbers():
+    """rollout_batch split over threads (equal parts, the last padded) equals one scan, bit for bit,
+    for a batch that does not divide evenly; the parts run at once; a bad ``workers`` is refused."""
+    base = jaxdsc.presets.yue2017(t_final=0.05)
+    batch = jaxdsc.stack([base.replace(x0=jnp.array([0.002 * i, 0.0])) for i in range(5)])
+    one = jaxdsc.rollout_batch(batch, record=("z1", "c_hat"), workers=1)
+    for w in (2, 3, 8):  # 3 + 2 (one padded), 2 + 2 + 1 ..., more workers than loops
+        split = jaxdsc.rollout_batch(batch, record=("z1", "c_hat"), workers=w)
+        assert split.z1.shape == one.z1.shape
+        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(split), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="workers"):
+            jaxdsc.rollout_batch(batch, workers=bad)
+    assert sim.default_workers() >= 1
+
+
+def test_map_threads_keeps_order_and_overlaps():
+    import threading
+    import time
+
+    running, peak, lock = [0], [0], threading.Lock()
+
+    def f(x):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        time.sleep(0.05 * (3 - x % 3))  # later items finish first
+        with lock:
+            running[0] -= 1
+        return x * x
+
+    assert list(sim.map_threads(f, range(7), 3)) == [x * x for x in range(7)]
+    assert peak[0] == 3
+    assert list(sim.map_threads(f, range(4), 1)) == [0, 1, 4, 9]
+    # a consumer that stops early leaves no call running
+    it = sim.map_threads(f, range(100), 2)
+    assert next(it) == 0
+    it.close()
+    assert running[0] == 0
 
 
 def test_third_order_plant_tracks():

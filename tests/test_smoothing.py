@@ -67,9 +67,9 @@ def test_gradient_on_the_surrogate_reports_the_exact_cost_and_the_backlash_surro
     train = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(2), 0)
     w = scenario.as_float(tune.CostWeights(peak=0.0))
     space = tune.GainSpace(names=("lam",))
-    m = tune.Gradient(opt=tune.make_optimizer(lr=0.05, iters=2), mode="forward", smooth_vdot=300.0)
+    m = tune.Gradient(opt=tune.make_optimizer(lr=0.05, iters=2), adjoint=jaxdsc.Forward(), smooth_vdot=300.0)
     assert not m.exact and tune.Gradient().exact
-    st = tune.optimize(space, train, w, 2, state=tune.init_state(space, sc, m), patience=10, method=m)
+    st = tune.optimize(space, train, w, 2, state=tune.init(space, sc, m), patience=10, method=m)
     row = st.history[0]
     cost = tune.batch_cost(space)
     u0 = tune.start_point(space, sc)

@@ -1,6 +1,6 @@
-"""Reverse mode with a tape of node samples (``sim._tape_scan``, the default gradient path).
+"""Reverse mode with a tape of node samples (``adjoint.Tape``, the default gradient path).
 
-1. ``sim._buffer_at`` rebuilds the ring buffer at any step from the initial buffer and the tape,
+1. ``delay.buffer_at`` rebuilds the ring buffer at any step from the initial buffer and the tape,
    exactly as the step's writes left it — across several wraps of the ring.
 2. The gradient of a cost through the tape scheme over several segments (and, with ``-m slow``,
    with a tail segment, and through nested checkpointing) equals plain autodiff through the scan
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import jaxdsc
-from jaxdsc import delay, montecarlo, scenario, sim
+from jaxdsc import adjoint, delay, montecarlo, scenario, sim
 
 
 def test_buffer_at_matches_the_writes_across_wraps():
@@ -23,7 +23,7 @@ def test_buffer_at_matches_the_writes_across_wraps():
     tape = jnp.asarray(rng.normal(size=(steps, s, b)))
     buf = buf0
     for k in range(steps + 1):
-        np.testing.assert_array_equal(np.asarray(sim._buffer_at(buf0, tape, jnp.asarray(k))), np.asarray(buf))
+        np.testing.assert_array_equal(np.asarray(delay.buffer_at(buf0, tape, jnp.asarray(k))), np.asarray(buf))
         if k < steps:
             buf = delay.write(buf, jnp.asarray(k), tape[k])
 
@@ -35,8 +35,8 @@ def batch64():
         return scenario.as_float(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(2), seed=5))
 
 
-def _cost(batch, gains, checkpoint, **kw):
-    res = sim.simulate_batch(batch.replace(gains=gains), record=(), checkpoint=checkpoint, **kw)
+def _cost(batch, gains, adj):
+    res = sim.simulate_batch(batch.replace(gains=gains), record=(), adjoint=adj)
     it = res.integrals
     return jnp.sum(it.iz1 + 0.1 * it.iv2 + 1e-3 * it.idv2 + it.ipen + 0.5 * it.lse_v)
 
@@ -44,39 +44,44 @@ def _cost(batch, gains, checkpoint, **kw):
 @pytest.fixture(scope="module")
 def plain_grad(batch64):
     with jax.enable_x64(True):
-        return jax.jit(jax.value_and_grad(lambda g: _cost(batch64, g, False)))(batch64.gains)
+        return jax.jit(jax.value_and_grad(lambda g: _cost(batch64, g, adjoint.Direct())))(batch64.gains)
 
 
-@pytest.mark.parametrize("kw", [
-    {"checkpoint": "tape", "chunk": 35},  # 2 segments
+@pytest.mark.parametrize("adj", [
+    adjoint.Tape(chunk=35),  # 2 segments
     # each further float64 gradient compile costs about a minute: a tail segment (2 segments of 30 + 10
     # steps) and nested checkpointing (the earlier default) run with -m slow
-    pytest.param({"checkpoint": "tape", "chunk": 30}, marks=pytest.mark.slow),
-    pytest.param({"checkpoint": "nested", "levels": 2}, marks=pytest.mark.slow),
+    pytest.param(adjoint.Tape(chunk=30), marks=pytest.mark.slow),
+    pytest.param(adjoint.Nested(levels=2), marks=pytest.mark.slow),
 ])
-def test_gradient_equals_plain_autodiff(batch64, plain_grad, kw):
+def test_gradient_equals_plain_autodiff(batch64, plain_grad, adj):
     # one segment, the default at short horizons, is what test_tune's finite-difference test runs
     with jax.enable_x64(True):
         assert batch64.config.steps == 70
         v_ref, g_ref = plain_grad
-        v, g = jax.jit(jax.value_and_grad(lambda g: _cost(batch64, g, **kw)))(batch64.gains)
+        v, g = jax.jit(jax.value_and_grad(lambda g: _cost(batch64, g, adj)))(batch64.gains)
         assert float(v) == pytest.approx(float(v_ref), rel=1e-12)
         nonzero = 0
         flat_ref = jax.tree_util.tree_flatten_with_path(g_ref)[0]
         for (path, r), a in zip(flat_ref, jax.tree.leaves(g), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(r), rtol=1e-9, atol=1e-12 * float(abs(v_ref)),
-                                       err_msg=f"{kw} {jax.tree_util.keystr(path)}")
+                                       err_msg=f"{adj} {jax.tree_util.keystr(path)}")
             nonzero += int(np.any(np.asarray(r) != 0))
         assert nonzero >= 5
 
 
 def test_segment_length_prefers_divisors():
-    assert sim._segment_length(200_000, 500) == 500
-    assert sim._segment_length(1_000, 300) == 250
-    assert sim._segment_length(70, 30) == 30  # no divisor of 70 in [15, 30]: a tail segment
-    assert sim._segment_length(40, 500) == 40
+    assert adjoint._segment_length(200_000, 500) == 500
+    assert adjoint._segment_length(1_000, 300) == 250
+    assert adjoint._segment_length(70, 30) == 30  # no divisor of 70 in [15, 30]: a tail segment
+    assert adjoint._segment_length(40, 500) == 40
 
 
-def test_bad_checkpoint_scheme_is_refused(batch64):
-    with jax.enable_x64(True), pytest.raises(ValueError, match="checkpoint must be"):
-        sim.simulate_batch(batch64, record=(), checkpoint="sqrt")
+def test_bad_adjoint_is_refused(batch64):
+    with jax.enable_x64(True), pytest.raises(ValueError, match="adjoint must be"):
+        sim.simulate_batch(batch64, record=(), adjoint="sqrt")
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="Tape.chunk must be"):
+            adjoint.Tape(chunk=bad)
+        with pytest.raises(ValueError, match="Nested.levels must be"):
+            adjoint.Nested(levels=bad)

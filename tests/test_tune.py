@@ -29,7 +29,7 @@ def test_import_jaxdsc_exposes_the_study_modules():
 
 def test_cost_terms_scale_with_paper_gains():
     sc = scenario.as_float(jaxdsc.presets.yue2017(t_final=2.0))
-    j, aux = jax.jit(lambda s: tune.tracking_cost(s, checkpoint=False))(sc)
+    j, aux = jax.jit(lambda s: tune.tracking_cost(s, adjoint=jaxdsc.Direct()))(sc)
     assert np.isfinite(float(j)) and not bool(aux["diverged"])
     for k in ("track", "effort", "chatter", "sat"):
         assert float(aux[k]) >= 0
@@ -77,7 +77,7 @@ def test_gain_space_roundtrip_and_bounds():
         tune.random_search(high, batch, w, sc.gains, n_evals=2)
     opt = tune.make_optimizer(iters=2)
     with pytest.raises(ValueError, match="c_min.*exceeds.*c0"):
-        tune.optimize(high, batch, w, 2, opt, tune.init_state(high, sc.gains, opt))
+        tune.optimize(high, batch, w, 2, opt, tune.init(high, sc.gains, opt))
 
 
 @pytest.mark.slow  # Adam's descent and determinism are also the CLI resume tests' (tests/test_tuning_cli.py)
@@ -87,10 +87,10 @@ def test_optimize_reduces_cost_and_is_deterministic():
     space = tune.GainSpace(names=("tau", "lam"))
     w = scenario.as_float(tune.CostWeights())
     opt = tune.make_optimizer(lr=0.1, iters=4)
-    s1 = tune.optimize(space, batch, w, 4, opt, tune.init_state(space, sc.gains, opt))
+    s1 = tune.optimize(space, batch, w, 4, opt, tune.init(space, sc.gains, opt))
     costs = [r["cost"] for r in s1.history]
     assert min(costs) < costs[0]
-    s_half = tune.optimize(space, batch, w, 2, opt, tune.init_state(space, sc.gains, opt))
+    s_half = tune.optimize(space, batch, w, 2, opt, tune.init(space, sc.gains, opt))
     s2 = tune.optimize(space, batch, w, 4, opt, s_half)
     for k in s1.u:
         np.testing.assert_array_equal(np.asarray(s1.u[k]), np.asarray(s2.u[k]))
@@ -109,7 +109,7 @@ def test_smooth_peak_bounds_max_v_and_prices_it():
     sc = scenario.as_float(_short(0.2, 1e-3))
     for soft in (0.1, 0.5, 2.0):
         w = scenario.as_float(tune.CostWeights(v_soft=soft, v_limit=5.0))
-        res = jaxdsc.sim.simulate(sc, record=("v",), v_limit=w.v_limit, v_soft=w.v_soft)
+        res = jaxdsc.sim.simulate(sc, record=("v",), limits=w.limits)
         it = res.integrals
         peak = soft * float(it.lse_v)
         vmax = float(it.max_v)
@@ -119,4 +119,4 @@ def test_smooth_peak_bounds_max_v_and_prices_it():
         assert float(terms["peak"]) == pytest.approx(float(w.peak) * max(peak - 5.0, 0.0) ** 2, rel=1e-4)
     # a limit above the peak costs nothing
     w = scenario.as_float(tune.CostWeights(v_limit=1e3))
-    assert float(tune.tracking_cost(sc, weights=w, checkpoint=False)[1]["peak"]) == 0.0
+    assert float(tune.tracking_cost(sc, weights=w, adjoint=jaxdsc.Direct())[1]["peak"]) == 0.0

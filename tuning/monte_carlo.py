@@ -11,9 +11,10 @@ Files written into ``--out`` (all atomically), by :func:`jaxdsc.montecarlo.write
 comparison, parameter sensitivities, worst samples, how the envelopes were obtained; a resumed study
 writes the same file as an uninterrupted one), ``metrics_<design>.npz``, ``params.npz``,
 ``kept_<design>.npz``, ``envelopes.npz``, the figures ``envelope``, ``histograms``, ``scatter``, and
-``checkpoint.npz`` (the state after the last finished chunk, for ``--resume``).  One writer per ``--out``
-(a second one is refused).  Envelopes rest on all samples when n × (record points) ≤
-``--envelope-max-values``, else on the ``--keep-random`` uniformly drawn samples.
+``checkpoint.npz`` (the state after the last finished chunk, by :func:`jaxdsc.montecarlo.save`, for
+``--resume``; a checkpoint of an older jaxdsc is refused).  One writer per ``--out`` (a second one is
+refused).  Envelopes rest on all samples when n × (record points) ≤ ``--envelope-max-values``, else on
+the ``--keep-random`` uniformly drawn samples.
 
 Exit status: 0 done, 2 bad arguments or an invalid scenario / uncertainty spec, 3 stopped early
 (``--stop-after-chunks``, a testing hook that simulates an interruption after a checkpoint).
@@ -232,7 +233,6 @@ def _study(args: argparse.Namespace, sc: Any, designs: dict[str, Any], unc: Any,
 
     import jaxdsc
     from jaxdsc import montecarlo as mc
-    from jaxdsc._io import atomic_savez
 
     out, writer = args.out, jax.process_index() == 0
     n = args.n
@@ -250,16 +250,15 @@ def _study(args: argparse.Namespace, sc: Any, designs: dict[str, Any], unc: Any,
                         "--force to start over")
         else:
             try:
-                with np.load(ckpt, allow_pickle=False) as z:
-                    state = {k: z[k] for k in z.files}
-            except Exception as e:  # noqa: BLE001
-                return fail(f"cannot read {ckpt} ({e}); use --force to start over")
-            say(f"resuming from {ckpt} ({int(state['next_chunk'])} chunk(s) done)")
+                state = mc.load(ckpt)
+            except (OSError, ValueError) as e:  # unreadable, or written by an older jaxdsc
+                return fail(f"{e}; use --force to start over")
+            say(f"resuming from {ckpt} ({state.next_chunk} chunk(s) done)")
     elif args.resume:
         say(f"no checkpoint in {out}; starting a new study")
 
     n_chunks = -(-n // chunk)
-    done0 = int(state["next_chunk"]) if state is not None else 0
+    done0 = state.next_chunk if state is not None else 0
     say(f"preset {args.preset}: dt = {sc.config.dt:g} s, t_final = {sc.config.t_final:g} s, "
         f"envelope grid {sc.config.record_dt:g} s ({sc.config.n_records} points); n = {n} in {n_chunks} chunk(s) "
         f"of {chunk}; designs: {', '.join(designs)}; {len(unc.dists)} uncertain parameter(s)"
@@ -272,9 +271,9 @@ def _study(args: argparse.Namespace, sc: Any, designs: dict[str, Any], unc: Any,
         bar = None
     counter = {"n": 0}
 
-    def on_chunk(done: int, st: dict[str, np.ndarray]) -> None:
+    def on_chunk(done: int, st: mc.StudyState) -> None:
         if writer:
-            atomic_savez(ckpt, st)
+            mc.save(st, ckpt)
         counter["n"] += 1
         if bar is not None:
             bar.update(done - bar.n)
@@ -292,7 +291,7 @@ def _study(args: argparse.Namespace, sc: Any, designs: dict[str, Any], unc: Any,
         say(f"stopped after {counter['n']} chunk(s) (--stop-after-chunks); continue with --resume")
         return 3
     except ValueError as e:
-        if state is not None and "different settings" in str(e):
+        if state is not None and str(e).startswith("state"):  # montecarlo.run refused the checkpoint
             return fail(f"{ckpt}: {e}; use --force to start over")
         hint = ""
         if args.uncertainty is None and "uncertainty path" in str(e):

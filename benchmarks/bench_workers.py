@@ -1,11 +1,12 @@
 """Every core by default: compiled calls from several threads (``workers``) against one call at a time.
 
-XLA:CPU runs one compiled call on one core.  ``rollout_batch``, ``montecarlo.run`` and CMA-ES's
-population (``tune.evaluate_population``) therefore split their work into ``workers`` independent
-calls made from as many threads (``sim.map_threads``; default ``sim.default_workers()``: one per core
-this process may use).  This script times each of them with ``workers=1`` and with the default, in one
-process, alternating (``--rounds`` rounds; each entry the median of the rounds' times), and checks that
-the numbers are identical.  ``--write`` puts the table into benchmarks/RESULTS.md, section "cores".
+XLA:CPU runs one compiled call on one core.  ``rollout_batch``, ``montecarlo.run``, CMA-ES's
+population (``tune.evaluate_population``) and Adam's per-sample gradients (``tune.Gradient``)
+therefore split their work into ``workers`` independent calls made from as many threads
+(``sim.map_threads``; default ``sim.default_workers()``: one per core this process may use).
+This script times each of them with ``workers=1`` and with the default, in one process, alternating
+(``--rounds`` rounds; each entry the median of the rounds' times), and checks that the numbers are
+identical.  ``--write`` puts the table into benchmarks/RESULTS.md, section "cores".
 
     python benchmarks/bench_workers.py [--b 256,1024,4096] [--horizon 1] [--mc-n 4096] [--rounds 5] [--write]
 """
@@ -61,8 +62,15 @@ def _cases(bs: list[int], horizon: float, mc_n: int, mc_horizon: float, workers:
     key = jax.random.PRNGKey(0)
     U = jax.tree.map(lambda v: v + 0.3 * jax.random.normal(key, (pop,) + v.shape, v.dtype), u0)
     cases.append({"what": f"CMA-ES generation: {pop} candidates × 8 plants, 5 s at dt 5e-4 (the tuner's default)",
-                  "loop_steps": pop * 8 * tr.config.steps,
+                  "loop_steps": pop * 8 * tr.config.steps, "kind": "cmaes",
                   "fn": lambda w: jax.block_until_ready(tune.evaluate_population(space, U, train, w8, w))})
+    adam = {k: tune.Gradient(workers=k) for k in (1, workers)}  # built once: the compiled step is cached per method
+    opt0 = adam[1].init(u0)
+    cases.append({"what": "Adam iteration (tape reverse mode): 8 plants, 5 s at dt 5e-4", "kind": "adam",
+                  "loop_steps": 8 * tr.config.steps,
+                  "fn": lambda w: adam[w].step(space, u0, opt0, train, w8)[:2]})
+    for c in cases:
+        c.setdefault("kind", "rollout" if "rollout" in c["what"] else "mc")
     return cases
 
 
@@ -99,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mc-n", type=int, default=4096, help="montecarlo.run samples")
     ap.add_argument("--mc-horizon", type=float, default=2.0, help="montecarlo.run horizon (s, default step)")
     ap.add_argument("--rounds", type=int, default=5, help="alternating timing rounds (median kept)")
+    ap.add_argument("--cases", default="rollout,mc,cmaes,adam", help="which calls to time (comma-separated)")
     ap.add_argument("--write", action="store_true", help="write RESULTS.md section 'cores'")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -109,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         print("this process may use one core only: nothing to compare")
         return 0
     cases = _cases([int(x) for x in args.b.split(",") if x.strip()], args.horizon, args.mc_n, args.mc_horizon, workers)
+    cases = [c for c in cases if c["kind"] in args.cases.split(",")]
     body = table(measure(cases, workers, args.rounds), workers)
     print(body)
     if args.write:
@@ -116,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
 
         write_section("cores", "\n".join([
             "## Every core by default (`benchmarks/bench_workers.py`)", "", machine(), "",
-            "XLA:CPU runs one compiled call on one core; `rollout_batch`, `montecarlo.run` and CMA-ES's population split "
+            "XLA:CPU runs one compiled call on one core; `rollout_batch`, `montecarlo.run`, CMA-ES's population and "
+            "Adam's per-sample gradients split "
             f"their work into `workers` independent calls from as many threads (default: one per core, here {workers}), "
             "without `XLA_FLAGS`. One process, the two settings timed alternately, "
             f"median of {args.rounds} rounds (compilation excluded); 'same numbers': every output bit-identical.", "",

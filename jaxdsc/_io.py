@@ -102,9 +102,12 @@ def lock_dir(path: str | os.PathLike[str], what: str = "--out") -> Iterator[Path
     holds it gets :class:`DirectoryInUse` at once (no waiting), with the holder's pid in the
     message.  The lock is an advisory ``flock`` on ``path/.lock``; the operating system drops it
     when the holder exits, even by ``kill -9``, so a stale lock file never blocks a later run.
-    Where ``fcntl`` is missing (Windows) the block runs unlocked.
+    Where ``fcntl`` is missing (Windows) the block runs unlocked.  A folder this call created is
+    removed again when the block raises while the folder holds nothing but the lock file (a run
+    refused before it wrote anything leaves nothing behind).
     """
     path = Path(path)
+    created = not path.exists()
     path.mkdir(parents=True, exist_ok=True)
     try:
         import fcntl
@@ -121,6 +124,13 @@ def lock_dir(path: str | os.PathLike[str], what: str = "--out") -> Iterator[Path
                                  f"or choose another {what}") from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        yield path
+        try:
+            yield path
+        except BaseException:
+            if created and os.listdir(path) == [LOCK_FILE]:
+                with contextlib.suppress(OSError):  # removed while still locked; a newcomer fails loudly
+                    os.unlink(path / LOCK_FILE)
+                    os.rmdir(path)
+            raise
     finally:
         os.close(fd)  # releases the lock

@@ -103,13 +103,6 @@ class Plant:
     def n_dist(self) -> int:
         return len(self.dist_rows)
 
-    def dist_matrix(self) -> np.ndarray:
-        """(n, n_dist) 0/1 matrix that routes each distributed integral to its row."""
-        s = np.zeros((self.n, self.n_dist))
-        for k, r in enumerate(self.dist_rows):
-            s[r, k] = 1.0
-        return s
-
 
 def broadcast_rows(x: Array, n: int, batch: tuple[int, ...] = ()) -> Array:
     """Broadcast a callable's output, (n,) or (n, *batch), to (n, *batch)."""

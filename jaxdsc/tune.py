@@ -389,60 +389,69 @@ def batch_value_and_grad(
     if micro_batch is not None and micro_batch < 1:
         raise ValueError(f"micro_batch must be a positive int or None (got {micro_batch!r})")
 
-    def per_sample(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict, dict]:
-        """(J (B,), aux, per-sample gradients (B, ...)) of one (micro-)batch."""
-        if not isinstance(adjoint, Forward):
-            # batch-last scan; each sample gets its own copy of u, so d(sum J)/d(u_b) = dJ_b/du
-            nb = batch.x0.shape[0]
-            ub = broadcast(u, nb)
-
-            def total(ub: dict[str, Array]) -> tuple[Array, tuple[Array, dict]]:
-                g = jax.vmap(space.to_gains)(ub, batch.gains)
-                j, aux = batch_tracking_cost(batch, g, w, adjoint)
-                return jnp.sum(j), (j, aux)
-
-            grad, (j, aux) = jax.grad(total, has_aux=True)(ub)
-            return j, aux, grad
-
-        # forward mode: one batch-last pass carrying one tangent per scalar of u
-        # (sim.simulate_batch_jvp).  The direction e_p perturbs every sample's own copy of u, so the
-        # output tangent is dJ_b/du_p for all b together.
-        nb = batch.x0.shape[0]
-        flat, unravel = jax.flatten_util.ravel_pytree(u)
-        fb = jnp.broadcast_to(flat, (nb,) + flat.shape)
-
-        def gains_of(fb: Array) -> Gains:
-            return jax.vmap(lambda f, g0: space.to_gains(unravel(f), g0))(fb, batch.gains)
-
-        eye = jnp.eye(flat.shape[0], dtype=flat.dtype)
-        g, dg = jax.vmap(lambda e: jax.jvp(gains_of, (fb,), (jnp.broadcast_to(e, fb.shape),)),
-                         out_axes=(None, 0))(eye)
-        res, dint = sim.simulate_batch_jvp(batch.replace(gains=g), dg, w.limits)
-        j, aux = loop_cost(res, w, batch.config)
-        dj = jax.vmap(lambda d: jax.jvp(lambda it: loop_cost(res.replace(integrals=it), w, batch.config)[0],
-                                        (res.integrals,), (d,))[1])(dint)  # (P, B)
-        grad = jax.vmap(unravel)(dj.T)
-        return j, aux, grad
-
     def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array], dict[str, Array]]:
-        j, aux, grad = sim.map_tiles(functools.partial(per_sample, u, w=w), batch, micro_batch)
-        bad = aux["diverged"]
-        grad = jax.tree.map(
-            lambda gr: jnp.where(
-                (bad | ~jnp.all(jnp.isfinite(gr), axis=tuple(range(1, gr.ndim))))[(...,) + (None,) * (gr.ndim - 1)],
-                0.0, gr),
-            grad,
-        )
-        if objective in ("log", "unit"):
-            if objective == "log":
-                scale = j
-            else:  # each sample's gradient to unit norm (zero ones stay zero)
-                sq = sum(jnp.sum(gr * gr, axis=tuple(range(1, gr.ndim))) for gr in jax.tree.leaves(grad))
-                scale = jnp.where(sq > 0, jnp.sqrt(sq), 1.0)
-            grad = jax.tree.map(lambda gr: gr / scale[(...,) + (None,) * (gr.ndim - 1)], grad)
-        return jnp.mean(j), jax.tree.map(lambda gr: jnp.mean(gr, axis=0), grad), dict(aux, cost=j)
+        per = functools.partial(per_sample_gradients, space, adjoint, u, w=w)
+        return reduce_gradients(*sim.map_tiles(per, batch, micro_batch), objective)
 
     return jax.jit(f)
+
+
+def per_sample_gradients(space: GainSpace, adjoint: Adjoint, u: dict[str, Array], batch: Scenario,
+                         w: CostWeights) -> tuple[Array, dict[str, Array], dict[str, Array]]:
+    """(J (B,), aux (B,), dJ_b/du (B, ...)) of every loop of a stacked batch, each on its own
+    (traceable; ``adjoint`` as in :func:`batch_value_and_grad`)."""
+    nb = batch.x0.shape[0]
+    if not isinstance(adjoint, Forward):
+        # batch-last scan; each sample gets its own copy of u, so d(sum J)/d(u_b) = dJ_b/du
+        ub = broadcast(u, nb)
+
+        def total(ub: dict[str, Array]) -> tuple[Array, tuple[Array, dict]]:
+            g = jax.vmap(space.to_gains)(ub, batch.gains)
+            j, aux = batch_tracking_cost(batch, g, w, adjoint)
+            return jnp.sum(j), (j, aux)
+
+        grad, (j, aux) = jax.grad(total, has_aux=True)(ub)
+        return j, aux, grad
+
+    # forward mode: one batch-last pass carrying one tangent per scalar of u
+    # (sim.simulate_batch_jvp).  The direction e_p perturbs every sample's own copy of u, so the
+    # output tangent is dJ_b/du_p for all b together.
+    flat, unravel = jax.flatten_util.ravel_pytree(u)
+    fb = jnp.broadcast_to(flat, (nb,) + flat.shape)
+
+    def gains_of(fb: Array) -> Gains:
+        return jax.vmap(lambda f, g0: space.to_gains(unravel(f), g0))(fb, batch.gains)
+
+    eye = jnp.eye(flat.shape[0], dtype=flat.dtype)
+    g, dg = jax.vmap(lambda e: jax.jvp(gains_of, (fb,), (jnp.broadcast_to(e, fb.shape),)),
+                     out_axes=(None, 0))(eye)
+    res, dint = sim.simulate_batch_jvp(batch.replace(gains=g), dg, w.limits)
+    j, aux = loop_cost(res, w, batch.config)
+    dj = jax.vmap(lambda d: jax.jvp(lambda it: loop_cost(res.replace(integrals=it), w, batch.config)[0],
+                                    (res.integrals,), (d,))[1])(dint)  # (P, B)
+    return j, aux, jax.vmap(unravel)(dj.T)
+
+
+def reduce_gradients(j: Array, aux: dict[str, Array], grad: dict[str, Array],
+                     objective: str) -> tuple[Array, dict[str, Array], dict[str, Array]]:
+    """(mean J, the batch gradient of ``objective``, aux with the per-sample ``cost``) from the
+    per-sample values of :func:`per_sample_gradients`: a diverged or non-finite sample's gradient
+    is zero (see :func:`batch_value_and_grad` for the objectives)."""
+    bad = aux["diverged"]
+    grad = jax.tree.map(
+        lambda gr: jnp.where(
+            (bad | ~jnp.all(jnp.isfinite(gr), axis=tuple(range(1, gr.ndim))))[(...,) + (None,) * (gr.ndim - 1)],
+            0.0, gr),
+        grad,
+    )
+    if objective in ("log", "unit"):
+        if objective == "log":
+            scale = j
+        else:  # each sample's gradient to unit norm (zero ones stay zero)
+            sq = sum(jnp.sum(gr * gr, axis=tuple(range(1, gr.ndim))) for gr in jax.tree.leaves(grad))
+            scale = jnp.where(sq > 0, jnp.sqrt(sq), 1.0)
+        grad = jax.tree.map(lambda gr: gr / scale[(...,) + (None,) * (gr.ndim - 1)], grad)
+    return jnp.mean(j), jax.tree.map(lambda gr: jnp.mean(gr, axis=0), grad), dict(aux, cost=j)
 
 
 @functools.lru_cache(maxsize=32)
@@ -575,7 +584,9 @@ class Gradient(_JittedStep):
     (cheaper, and fewer kinks), and ``smooth_vdot`` / ``smooth_chat``, smoothing widths of the
     backlash reversals and the ĉ projection (:class:`jaxdsc.scenario.SimConfig`).  With a
     surrogate, the cost reported (and used for the best iterate) stays the exact training cost,
-    from one extra forward pass per iteration."""
+    from one extra forward pass per iteration.  ``workers``: the batch's per-sample gradients are
+    computed in that many parts at once, from as many threads (None: every core on a CPU); the
+    numbers do not depend on it (:func:`per_sample_gradients`, then :func:`reduce_gradients`)."""
 
     opt: optax.GradientTransformation = dataclasses.field(default_factory=make_optimizer)
     adjoint: Adjoint = TAPE
@@ -584,6 +595,7 @@ class Gradient(_JittedStep):
     smooth_vdot: float = 0.0
     smooth_chat: float = 0.0
     name: str = "adam"
+    workers: int | None = None
 
     @property
     def exact(self) -> bool:
@@ -591,7 +603,7 @@ class Gradient(_JittedStep):
         return self.horizon is None and self.smooth_vdot == 0 and self.smooth_chat == 0
 
     def _f(self, space: GainSpace) -> Callable:
-        return _gradient_step(space, self)
+        return functools.partial(_gradient_iteration, space, self)
 
     def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
         super().warmup(space, u, opt_state, train, w)
@@ -626,15 +638,32 @@ class Gradient(_JittedStep):
 
 
 @functools.lru_cache(maxsize=16)
-def _gradient_step(space: GainSpace, method: Gradient) -> Callable:
-    vg = batch_value_and_grad(space, method.adjoint, method.objective)
+def _gradient_programs(space: GainSpace, method: Gradient) -> tuple[Callable, Callable]:
+    """The two compiled halves of a :class:`Gradient` iteration: the per-sample values and
+    gradients of (a part of) the batch, and the reduction with the optax update."""
 
-    def f(u: dict, opt_state: Any, train: Scenario, w: CostWeights) -> tuple:
-        j, grad, aux = vg(u, method.surrogate(train), w)
-        updates, opt_state = method.opt.update(grad, opt_state, u)
-        return j, aux, grad, optax.apply_updates(u, updates), opt_state
+    def update(u: dict, opt_state: Any, j: Array, aux: dict, grad: dict) -> tuple:
+        jm, gm, aux = reduce_gradients(j, aux, grad, method.objective)
+        updates, opt_state = method.opt.update(gm, opt_state, u)
+        return jm, aux, gm, optax.apply_updates(u, updates), opt_state
 
-    return jax.jit(f)
+    return jax.jit(functools.partial(per_sample_gradients, space, method.adjoint)), jax.jit(update)
+
+
+def _gradient_iteration(space: GainSpace, method: Gradient, u: dict, opt_state: Any, train: Scenario,
+                        w: CostWeights) -> tuple:
+    """(J, aux, grad, u_next, opt_state) of one iteration; the per-sample part in ``method.workers``
+    parts at once (equal parts, the last padded; the padding is dropped before the reduction)."""
+    per, update = _gradient_programs(space, method)
+    batch = method.surrogate(train)
+    nb = _nb(batch)
+    parts = min(sim.check_workers(method.workers), nb)
+    if parts == 1:
+        j, aux, grad = per(u, batch, w)
+    else:
+        pieces, _ = sim.split_batch(batch, parts)
+        j, aux, grad = sim.join_batch(list(sim.map_threads(lambda b: per(u, b, w), pieces, parts)), nb)
+    return update(u, opt_state, j, aux, grad)
 
 
 def _warm(f: Callable, u: dict, opt_state: Any, train: Scenario, w: CostWeights) -> None:

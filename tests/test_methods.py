@@ -110,3 +110,23 @@ def test_unit_objective_averages_unit_directions():
 
 def optax_norm(tree):
     return jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree.leaves(tree)))
+
+
+def test_gradient_workers_give_the_same_iterates():
+    """A Gradient iteration's per-sample gradients computed in parts from two threads (3 plants: 2 + 1,
+    the last part padded) give the iterates of one part, bit for bit (forward mode on one gain: a
+    cheap compile); a bad ``workers`` is refused."""
+    sc, _, w = _problem()
+    train = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(3), 0)
+    space = tune.GainSpace(names=("lam",))
+    runs = {}
+    for workers in (1, 2):
+        m = tune.Gradient(opt=tune.make_optimizer(lr=0.05, iters=3), adjoint=jaxdsc.Forward(), workers=workers)
+        runs[workers] = tune.optimize(space, train, w, 3, m, tune.init(space, sc, m), patience=10)
+    for key in ("cost", "grad_norm", "rms_z1"):
+        assert [r[key] for r in runs[1].history] == [r[key] for r in runs[2].history], key
+    np.testing.assert_array_equal(np.asarray(runs[1].u["lam"]), np.asarray(runs[2].u["lam"]))
+    assert len(runs[1].history) == 3
+    m = tune.Gradient(workers=0)
+    with pytest.raises(ValueError, match="workers"):
+        tune.optimize(space, train, w, 1, m, tune.init(space, sc, m))

@@ -259,6 +259,7 @@ def test_controller_option_tunes_that_controller(tmp_path: Path, controller: str
     capsys.readouterr()
     assert cli.main([*args, "--tune", "tau", "--out", str(tmp_path / "bad")]) == 2
     assert "has no tunable ['tau']" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()  # a refused run leaves no folder behind
     assert cli.main([*args[:-2], "--iters", "3", "--resume", "--out", str(out)]) == 2
     assert "controller" in capsys.readouterr().err
 

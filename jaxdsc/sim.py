@@ -792,10 +792,11 @@ def rollout_batch(
     Every Result field gains the leading batch axis.  New values of the same shapes reuse the
     compiled program.  ``workers``: calls run at once from as many threads (:func:`map_threads`;
     None, the default: :func:`default_workers`, every core on a CPU); with more than one the batch is
-    split into equal parts, at least ``workers`` of them and of at most ``THREAD_PART`` loops each.  ``tile``: loops simulated together within a part (:func:`map_tiles`;
-    None, the default: the whole part at once, which keeps the time per loop-step flat in B up to
-    B = 16384 at least, see benchmarks/RESULTS.md "kernels"); a tile bounds the peak memory.  The
-    numbers are the same for any ``workers`` and ``tile``: loops are independent.
+    split into equal parts, at least ``workers`` of them and of at most ``THREAD_PART`` loops each.
+    ``tile``: loops simulated together within a part (:func:`map_tiles`; None, the default: the
+    whole part at once, which keeps the time per loop-step flat in B up to B = 16384 at least, see
+    benchmarks/RESULTS.md "kernels"); a tile bounds the peak memory.  The numbers are the same for
+    any ``workers`` and ``tile``: loops are independent.
     """
     if tile is not None and (isinstance(tile, bool) or not isinstance(tile, int) or tile < 1):
         raise ValueError(f"tile must be a positive int or None (got {tile!r})")

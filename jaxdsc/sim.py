@@ -18,6 +18,7 @@ tuner and Monte Carlo are thin layers over it.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import functools
 import itertools
@@ -724,15 +725,36 @@ def check_workers(workers: int | None, devices_per_call: int = 1) -> int:
     return int(workers)
 
 
+# JAX settings that a context manager can set for one thread only (e.g. ``with jax.enable_x64(True)``):
+# the caller's values are set again in the threads of map_threads, or those would trace under the global ones
+_THREAD_LOCAL_SETTINGS = ("enable_x64", "default_device", "disable_jit", "debug_nans", "debug_infs",
+                          "default_matmul_precision", "numpy_dtype_promotion", "numpy_rank_promotion")
+
+
+def _in_callers_context(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """``fn`` run under the calling thread's values of ``_THREAD_LOCAL_SETTINGS``."""
+    values = {k: getattr(jax.config, f"jax_{k}") for k in _THREAD_LOCAL_SETTINGS}
+
+    def run(x: Any) -> Any:
+        with contextlib.ExitStack() as stack:
+            for k, v in values.items():
+                stack.enter_context(getattr(jax, k)(v))
+            return fn(x)
+
+    return run
+
+
 def map_threads(fn: Callable[[Any], Any], items: Iterable[Any], workers: int) -> Iterator[Any]:
     """``fn(item)`` for each item, in order, with up to ``workers`` calls running at once in threads
     (``workers`` = 1: in this thread, one after the other).  The results are those of the
-    sequential loop; only the wall time changes.  If the consumer stops (an exception, e.g.
-    KeyboardInterrupt, or ``close``), calls not yet started are cancelled and the running ones
-    are waited for (as a single running call is)."""
+    sequential loop; only the wall time changes.  The threads run under the caller's thread-local
+    JAX settings (``jax.enable_x64``, ``jax.default_device``, ...).  If the consumer stops (an
+    exception, e.g. KeyboardInterrupt, or ``close``), calls not yet started are cancelled and the
+    running ones are waited for (as a single running call is)."""
     if workers <= 1:
         yield from map(fn, items)
         return
+    fn = _in_callers_context(fn)
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxdsc")
     try:
         it = iter(items)

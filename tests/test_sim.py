@@ -234,3 +234,29 @@ def test_no_buffer_copies_in_the_loop():
         copies = [ln for ln in txt.splitlines() if " copy(" in ln and shape in ln.split("=")[1].split(" copy(")[0]]
         assert not copies, copies[:3]
         assert shape in txt  # the buffer is really there
+
+
+def test_bad_effort_limits_are_refused_before_tracing():
+    sc = jaxdsc.presets.yue2017(t_final=0.05)
+    for lim, field in ((jaxdsc.EffortLimits(v_soft=0.0), "limits.v_soft"),
+                       (jaxdsc.EffortLimits(v_limit=float("nan")), "limits.v_limit"),
+                       (jaxdsc.EffortLimits(v_limit=-1.0), "limits.v_limit")):
+        with pytest.raises(ValueError, match=field):
+            jaxdsc.rollout(sc, limits=lim)
+        with pytest.raises(ValueError, match=field):
+            jaxdsc.rollout_batch(jaxdsc.stack([sc, sc]), limits=lim)
+
+
+def test_threads_keep_the_callers_jax_settings():
+    """map_threads runs its calls under the caller's thread-local settings: float64 under
+    ``jax.enable_x64`` stays float64 in the worker threads (rollout_batch splits into threads)."""
+    with jax.enable_x64(True):
+        dtypes = list(sim.map_threads(lambda _: jnp.zeros(1).dtype, range(4), 2))
+        assert dtypes == [jnp.float64] * 4
+        base = scenario.as_float(jaxdsc.presets.yue2017(t_final=0.02))
+        batch = jaxdsc.stack([base, base.replace(x0=base.x0 + 0.001)])
+        one = jaxdsc.rollout_batch(batch, record=("y",), workers=1)
+        two = jaxdsc.rollout_batch(batch, record=("y",), workers=2)
+        assert two.y.dtype == jnp.float64
+        np.testing.assert_array_equal(np.asarray(one.y), np.asarray(two.y))
+    assert list(sim.map_threads(lambda _: jnp.zeros(1).dtype, range(2), 2)) == [jnp.float32] * 2

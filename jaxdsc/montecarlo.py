@@ -640,28 +640,13 @@ class Worst(NamedTuple):
     records: dict[str, np.ndarray]
 
 
-class _Spare:
-    """Full-size buffers behind one line of states.  Each state's row arrays are read-only views of the
-    first m rows of these buffers, and :func:`merge` writes only rows past them, so no state it was given
-    changes.  ``next_chunk`` is that of the newest state on the buffers, the only one merged in place."""
-
-    def __init__(self) -> None:
-        self.next_chunk = -1
-        self.buffers: dict[tuple[str, ...], np.ndarray] = {}
-
-    def append(self, name: tuple[str, ...], old: np.ndarray | None, new: np.ndarray, rows: int) -> np.ndarray:
-        """``old`` (m, ...) (None: m = 0) followed by ``new``: a read-only view of the first m + len(new) rows
-        of the buffer ``name`` (``rows`` rows in all; allocated, and ``old`` copied in, on first use)."""
-        m = 0 if old is None else len(old)
-        buf = self.buffers.get(name)
-        if buf is None:
-            buf = self.buffers[name] = np.empty((rows,) + new.shape[1:], new.dtype)
-            if m:
-                buf[:m] = old
-        buf[m:m + len(new)] = new
-        view = buf[:m + len(new)]
-        view.flags.writeable = False
-        return view
+def _append(old: np.ndarray | None, new: np.ndarray) -> np.ndarray:
+    """``old`` (m, ...) (None: m = 0) followed by ``new``, as a new read-only array.  A copy per chunk:
+    O(n × chunks) bytes moved in all, small beside the simulations (10⁶ samples in chunks of 4096:
+    seconds for the metrics)."""
+    out = new.copy() if old is None else np.concatenate([old, new])
+    out.flags.writeable = False
+    return out
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -680,8 +665,7 @@ class StudyState:
     t:           (R,) record times once anything was recorded, else None.
 
     A state is a value: :func:`merge` returns a new one and never changes the arrays of the one it is
-    given (the (m, ...) arrays are read-only views of buffers that merge extends past them, without a
-    copy per chunk).  :func:`save` / :func:`load` write and read it as .npz (:meth:`to_arrays`).
+    given (its arrays are read-only).  :func:`save` / :func:`load` write and read it as .npz (:meth:`to_arrays`).
     """
 
     key: str
@@ -694,7 +678,6 @@ class StudyState:
     records_all: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
     params: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     t: np.ndarray | None = None
-    _spare: _Spare | None = dataclasses.field(default=None, repr=False)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The flat {name: array} form :func:`save` writes: ``format`` (:data:`STATE_VERSION`), ``key``,
@@ -775,8 +758,7 @@ def merge(state: StudyState, ci: int, out: Outputs, plan: StudyPlan) -> StudySta
     """The state after folding in one call's outputs: chunks ci, ci + 1, ... (as many as ``out`` holds),
     where ci must be ``state.next_chunk`` (chunks merge in order; padding rows past n are dropped).
 
-    Pure: ``state`` and its arrays stay as they are.  The new rows go into spare rows of the buffers
-    behind ``state`` when it is the newest state on them, else into fresh buffers (one copy)."""
+    Pure: ``state`` and its arrays stay as they are."""
     width = len(out.metrics[plan.labels[0]]["diverged"])
     if ci != state.next_chunk or not 0 <= ci < plan.n_chunks or width == 0 or width % plan.chunk:
         raise ValueError(f"merge: chunk {ci} ({width} rows) does not follow a state with next_chunk "
@@ -784,35 +766,32 @@ def merge(state: StudyState, ci: int, out: Outputs, plan: StudyPlan) -> StudySta
     idx = np.arange(ci * plan.chunk, ci * plan.chunk + width)
     real = idx < plan.n
     ids = idx[real]
-    spare = state._spare if state._spare is not None and state._spare.next_chunk == state.next_chunk else _Spare()
     pos = np.searchsorted(state.random_ids, ids)  # the random ids among this call's samples
     hit = (pos < plan.keep_random) & (state.random_ids[np.minimum(pos, plan.keep_random - 1)] == ids) \
         if plan.keep_random else np.zeros(len(ids), bool)
 
-    def rows(group: str, lab: str, new: Mapping[str, np.ndarray], size: int) -> dict[str, np.ndarray]:
+    def rows(group: str, lab: str, new: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         old = getattr(state, group).get(lab, {})
-        return {f: spare.append((group, lab, f), old.get(f), v, size) for f, v in new.items()}
+        return {f: _append(old.get(f), v) for f, v in new.items()}
 
-    params = {p: spare.append(("params", p), state.params.get(p), out.params[p][real], plan.n)
-              for p in plan.paths} if plan.return_params else {}
+    params = {p: _append(state.params.get(p), out.params[p][real]) for p in plan.paths} if plan.return_params else {}
     metrics, worst, random, records_all, t = {}, {}, {}, {}, state.t
     for lab in plan.labels:
         m = {k: out.metrics[lab][k][real] for k in METRICS}
-        metrics[lab] = rows("metrics", lab, m, plan.n)
+        metrics[lab] = rows("metrics", lab, m)
         recs = {f: v[real] for f, v in out.records[lab].items()}
         if not recs:
             continue
         if t is None:
             t = np.array(recs["t"][0])
         if plan.record_all:
-            records_all[lab] = rows("records_all", lab, {f: recs[f] for f in plan.record_all}, plan.n)
+            records_all[lab] = rows("records_all", lab, {f: recs[f] for f in plan.record_all})
         if plan.keep_worst:
             worst[lab] = _merge_worst(state.worst.get(lab), plan.keep_worst, ids, m, recs, plan.record)
         if plan.keep_random and plan.record:
-            random[lab] = rows("random", lab, {f: recs[f][hit] for f in plan.record}, plan.keep_random)
-    spare.next_chunk = min(ci + width // plan.chunk, plan.n_chunks)
-    return StudyState(state.key, state.parts, spare.next_chunk, state.random_ids, metrics, worst, random, records_all,
-                      params, t, spare)
+            random[lab] = rows("random", lab, {f: recs[f][hit] for f in plan.record})
+    return StudyState(state.key, state.parts, min(ci + width // plan.chunk, plan.n_chunks), state.random_ids, metrics,
+                      worst, random, records_all, params, t)
 
 
 def _merge_worst(w: Worst | None, k: int, ids: np.ndarray, m: Mapping[str, np.ndarray],

@@ -542,7 +542,6 @@ def _run(sc: Scenario, a: Any, record: Sequence[str] | None, limits: EffortLimit
         raise ValueError(f"unknown record field(s) {sorted(bad)}; allowed: {list(ALL_RECORD_FIELDS)}")
     have = set(LOOP_FIELDS) | set(sc.controller.record_fields)
     fields = tuple(f for f in record or () if f in have)  # the others stay None
-    limits = EffortLimits() if limits is None else limits
     if not fields:
         s_final = adjoint.run(_loop(cfg.steps), (sc, limits, a))
         return Result(diverged=s_final.diverged, t_diverged=s_final.t_diverged, integrals=s_final.acc)
@@ -689,12 +688,8 @@ def map_tiles(fn: Any, batch: Scenario, tile: int | None) -> Any:
     if tile is None or tile >= nb:
         return fn(batch)
     n = -(-nb // tile)
-    pad = n * tile - nb
-    tiles = jax.tree.map(
-        lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]).reshape((n, tile) + x.shape[1:]),
-        batch,
-    )
-    out = jax.lax.map(fn, tiles)
+    padded, _, _ = _pad_batch(batch, n)
+    out = jax.lax.map(fn, jax.tree.map(lambda x: x.reshape((n, tile) + x.shape[1:]), padded))
     return jax.tree.map(lambda x: x.reshape((n * tile,) + x.shape[2:])[:nb], out)
 
 
@@ -767,21 +762,27 @@ def map_threads(fn: Callable[[Any], Any], items: Iterable[Any], workers: int) ->
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def split_batch(batch: Any, parts: int) -> tuple[list[Any], int]:
-    """A stacked pytree (every leaf with leading axis B) in ``parts`` equal contiguous pieces (the
-    last padded with copies of element 0, so every piece has one shape and one compiled program),
-    and B.  :func:`join_batch` undoes it."""
+def map_parts(fn: Callable[[Any], Any], batch: Any, parts: int, workers: int) -> Any:
+    """``fn(batch)`` for a stacked pytree (every leaf, and every leaf of fn's output, with leading
+    axis B), computed as ``parts`` equal contiguous pieces (the last padded with copies of element 0
+    by :func:`_pad_batch`, so one compiled program serves them all) run ``workers`` at a time from
+    threads (:func:`map_threads`), the outputs joined and the padding dropped.  ``parts`` <= 1: one
+    call.  Elements are independent, so the numbers are those of one call."""
+    if parts <= 1:
+        return fn(batch)
+    padded, nb, size = _pad_batch(batch, parts)
+    pieces = [jax.tree.map(lambda x, i=i: x[i * size:(i + 1) * size], padded) for i in range(parts)]
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:nb], *map_threads(fn, pieces, workers))
+
+
+def _pad_batch(batch: Any, parts: int) -> tuple[Any, int, int]:
+    """(batch padded to ``parts`` × size elements with copies of element 0, B, size)."""
     nb = jax.tree.leaves(batch)[0].shape[0]
     size = -(-nb // parts)
     pad = parts * size - nb
-    full = jax.tree.map(lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) if pad else x,
-                        batch)
-    return [jax.tree.map(lambda x, i=i: x[i * size:(i + 1) * size], full) for i in range(parts)], nb
-
-
-def join_batch(pieces: Sequence[Any], nb: int) -> Any:
-    """The outputs of :func:`split_batch`'s pieces (leading axis = the piece's batch) as one, padding dropped."""
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:nb], *pieces)
+    if pad:
+        batch = jax.tree.map(lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]), batch)
+    return batch, nb, size
 
 
 def rollout(
@@ -829,11 +830,8 @@ def rollout_batch(
     # with threads, parts of at most THREAD_PART loops: two threads on larger parts ran slower than one
     # (their working sets share the caches; benchmarks/RESULTS.md "cores")
     parts = 1 if workers == 1 else min(nb, max(workers, -(-nb // THREAD_PART)))
-    if parts == 1:
-        return _simulate_batch_jit(batch, tuple(record), limits, tile)
-    pieces, nb = split_batch(batch, parts)
     run = functools.partial(_simulate_batch_jit, record=tuple(record), limits=limits, tile=tile)
-    return join_batch(list(map_threads(run, pieces, workers)), nb)
+    return map_parts(run, batch, parts, workers)
 
 
 def _checked_limits(limits: EffortLimits | None, dtype: Any) -> EffortLimits:

@@ -491,12 +491,8 @@ def evaluate_population(space: GainSpace, U: dict[str, Array], batch: Scenario, 
     at once from as many threads (:func:`jaxdsc.sim.map_threads`; None: every core on a CPU).  The
     numbers are those of one call (each candidate's loops are the same; tests/test_methods.py)."""
     f = population_cost(space)
-    p = jax.tree.leaves(U)[0].shape[0]
-    parts = min(sim.check_workers(workers), p)
-    if parts == 1:
-        return f(U, batch, w)
-    pieces, _ = sim.split_batch(U, parts)
-    return sim.join_batch(list(sim.map_threads(lambda c: f(c, batch, w), pieces, parts)), p)
+    parts = min(sim.check_workers(workers), jax.tree.leaves(U)[0].shape[0])
+    return sim.map_parts(lambda c: f(c, batch, w), U, parts, parts)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -656,13 +652,8 @@ def _gradient_iteration(space: GainSpace, method: Gradient, u: dict, opt_state: 
     parts at once (equal parts, the last padded; the padding is dropped before the reduction)."""
     per, update = _gradient_programs(space, method)
     batch = method.surrogate(train)
-    nb = _nb(batch)
-    parts = min(sim.check_workers(method.workers), nb)
-    if parts == 1:
-        j, aux, grad = per(u, batch, w)
-    else:
-        pieces, _ = sim.split_batch(batch, parts)
-        j, aux, grad = sim.join_batch(list(sim.map_threads(lambda b: per(u, b, w), pieces, parts)), nb)
+    parts = min(sim.check_workers(method.workers), _nb(batch))
+    j, aux, grad = sim.map_parts(lambda b: per(u, b, w), batch, parts, parts)
     return update(u, opt_state, j, aux, grad)
 
 

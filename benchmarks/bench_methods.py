@@ -68,7 +68,7 @@ def heldout_metrics(space, u, sc, n: int, seed: int, paper_rms: np.ndarray | Non
 
     w = tune.CostWeights()
     batch = space.explicit(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(n), seed))
-    _, aux = tune.batch_cost(space)(u, batch, w)
+    _, aux = tune.batch_cost(space, exact=True)(u, batch, w)  # the evaluation cost (exact peak)
     j, rms, vmax = (np.asarray(aux[k], np.float64) for k in ("cost", "rms_z1", "max_v"))
     div = np.asarray(aux["diverged"])
     out = {"cost": float(np.mean(j)), "rms_z1": float(np.mean(rms)), "share_v25": float(np.mean((vmax <= 25) & ~div)),
@@ -125,6 +125,7 @@ def run_one(spec: dict) -> dict:
         m, _ = heldout_metrics(space, st.best_u, ev, spec["heldout_n"], seed, paper_rms(ev, spec["heldout_n"], seed))
         row["heldout"][str(seed)] = m
     row["heldout_wall_s"] = time.perf_counter() - t0
+    row["heldout_cost"] = "exact"  # the evaluation cost prices the exact peak (rows without this key: smooth)
     row["best_u"] = {k: np.asarray(v).tolist() for k, v in st.best_u.items()}
     return row
 
@@ -189,6 +190,35 @@ def cmd_run(args: argparse.Namespace) -> None:
 
 def cmd_job(spec_json: str) -> None:
     print(json.dumps(run_one(json.loads(spec_json))))
+
+
+def cmd_reeval(args: argparse.Namespace) -> None:
+    """Score every stored run's best design again on the same held-out samples with today's evaluation
+    cost (the exact peak; rows written before it priced the smooth one), keeping the earlier figures under
+    "heldout_smooth".  The file is rewritten atomically after each row, so an interrupted pass resumes."""
+    import jax.numpy as jnp
+
+    from jaxdsc import presets, scenario, tune
+    from jaxdsc._io import atomic_write_text
+
+    sys.path.insert(0, str(HERE))
+    from _results import machine
+
+    rows = load()
+    ev = scenario.as_float(presets.yue2017())
+    on = machine().split(" · devices")[0]  # date, CPU, cores
+    for i, r in enumerate(rows):
+        if r.get("heldout_cost") == "exact":
+            continue
+        space = tune.GainSpace.ladder(r["rung"])
+        u = {k: jnp.asarray(v, jnp.float32) for k, v in r["best_u"].items()}
+        t0 = time.perf_counter()
+        new = {str(seed): heldout_metrics(space, u, ev, r["heldout_n"], seed, paper_rms(ev, r["heldout_n"], seed))[0]
+               for seed in HELDOUT_SEEDS}
+        rows[i] = dict(r, heldout=new, heldout_smooth=r["heldout"], heldout_cost="exact", rescored_on=on)
+        atomic_write_text(RUNS, "".join(json.dumps(x) + "\n" for x in rows))
+        print(f"{i + 1}/{len(rows)} {r['key']}: held-out {[round(v['cost'], 4) for v in r['heldout'].values()]} -> "
+              f"{[round(v['cost'], 4) for v in new.values()]} ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -278,10 +308,15 @@ def cmd_report(args: argparse.Namespace) -> None:
     lines = [
         "## Methods: gradient vs CMA-ES at equal wall time (`bench_methods.py`)",
         "",
-        f"{machine()}; each run one process pinned to one core (two at a time), float32.",
+        f"{args.machine or machine()}; each run one process pinned to one core (two at a time), float32."
+        + "".join(sorted({f" Held-out re-scored {r['rescored_on']}." for r in rows if r.get("rescored_on")})),
         f"Training: {rows[0]['batch']} perturbed yue2017 plants per draw, {rows[0]['horizon']:g} s at dt "
-        f"{rows[0]['dt']:g} s, default cost; held-out: 2 samples × {rows[0]['heldout_n']} plants, 50 s at the "
-        "default step, default cost. Wall time counts iterations only; compile time is listed apart.",
+        f"{rows[0]['dt']:g} s, default cost (the training objective); held-out: 2 samples × {rows[0]['heldout_n']} "
+        "plants, 50 s at the default step, scored with the evaluation cost (default weights, the peak term on the exact "
+        "max|v|; docs/methods.md"
+        + ("" if all(r.get("heldout_cost") == "exact" for r in rows) else
+           "; rows not yet re-scored by `bench_methods.py reeval` price the smooth peak")
+        + "). Wall time counts iterations only; compile time is listed apart.",
         "Rows `adam/.../smooth VDOT,CHAT` take the gradient on the smoothed training surrogate "
         "(`tune.Gradient(smooth_vdot=VDOT, smooth_chat=CHAT)`, docs/methods.md); their costs are the exact model's, "
         "from one extra forward pass per iteration inside the budget.",
@@ -392,12 +427,16 @@ def main() -> None:
     r.add_argument("--cores", default="0,1")
     j = sub.add_parser("job")
     j.add_argument("spec")
-    sub.add_parser("report")
+    rp = sub.add_parser("report")
+    rp.add_argument("--machine", default=None, help="the header's machine line, when the runs were made elsewhere")
+    sub.add_parser("reeval", help="score the stored designs again with today's evaluation cost")
     args = ap.parse_args()
     if args.cmd == "run":
         cmd_run(args)
     elif args.cmd == "job":
         cmd_job(args.spec)
+    elif args.cmd == "reeval":
+        cmd_reeval(args)
     else:
         cmd_report(args)
 

@@ -28,8 +28,9 @@ from jaxdsc import montecarlo, presets, runs, scenario, tune
 
 def evaluate_designs(sc: jaxdsc.Scenario, designs: dict[str, jaxdsc.Gains], n: int, seed: int,
                      chunk: int) -> dict[str, dict[str, float]]:
-    """Default cost, RMS z1, share with max|v| <= M, p99 / largest max|v| and divergences of every design
-    on the same ``n`` perturbed plants (``montecarlo.default_uncertainty``, ``seed``), full horizon."""
+    """Default cost (the evaluation cost: exact peak), RMS z1, share with max|v| <= M, p99 / largest
+    max|v| and divergences of every design on the same ``n`` perturbed plants
+    (``montecarlo.default_uncertainty``, ``seed``), full horizon."""
     # the acceptance is judged on the *default* cost (M = 25), whatever weights the run trained with
     w = scenario.as_float(tune.CostWeights())
     M = float(w.v_limit)
@@ -39,7 +40,7 @@ def evaluate_designs(sc: jaxdsc.Scenario, designs: dict[str, jaxdsc.Gains], n: i
     def evaluate(batch: jaxdsc.Scenario, g: jaxdsc.Gains) -> tuple:
         # one batch-last scan (same numbers as vmapping tune.tracking_cost)
         gb = scenario.broadcast(g, batch.x0.shape[0])
-        return tune.batch_tracking_cost(batch, gb, w, jaxdsc.Direct())
+        return tune.batch_tracking_cost(batch, gb, w, jaxdsc.Direct(), exact=True)  # the evaluation cost
 
     res = {}
     for name, g in designs.items():
@@ -63,6 +64,9 @@ def _design(doc: dict, fields: dict, sc: jaxdsc.Scenario, where: str) -> jaxdsc.
     """One design of a run's gains.json, read and checked by the library's one reader."""
     return runs.design_from_fields(runs.tuned_fields({**doc, "tuned": fields}, where, doc.get("controller", "dsc")),
                                    sc, where).gains
+
+
+DEFAULTS = {"--batch": 8, "--v-limit": 25.0}  # the CLI's, left out of the method column
 
 
 def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, section: str) -> None:
@@ -90,7 +94,11 @@ def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, sect
             how = (f"{method}, d = {dim}, seed {st['seed']}"
                    + (f", lr {st['lr']}" if method == "adam" else "")
                    + (f", smooth {st['smooth']}" if st.get("smooth") else "")
-                   + (", from --init" if st.get("init") else ""))
+                   + (", from --init" if st.get("init") else "")
+                   + "".join(f", {flag} {v}" for flag, v in (("--batch", st.get("batch")),
+                                                              ("--popsize", st.get("method_options", {}).get("popsize")),
+                                                              ("--v-limit", st.get("weights", {}).get("v_limit")))
+                             if v is not None and v != DEFAULTS.get(flag)))
             train = f"{d['costs']['train']['tuned']['cost']:.4g}"
             its = f"{opt['iterations']} ({opt['stopped_by']})"
             if "wall_s_iterations" in opt:  # runs written before the wall-clock bookkeeping have no times
@@ -106,7 +114,8 @@ def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, sect
         machine(),
         "",
         f"Held-out: {len(seeds)} samples of {n} perturbed plants (montecarlo.default_uncertainty, seeds "
-        f"{', '.join(map(str, seeds))}), {sc.config.t_final:g} s at dt {sc.config.dt:g}; default cost weights; every "
+        f"{', '.join(map(str, seeds))}), {sc.config.t_final:g} s at dt {sc.config.dt:g}; the evaluation cost "
+        "(default weights, the peak term on the exact max|v|; docs/methods.md); every "
         f"design on the same plants. Evaluation wall time {wall:.0f} s. Training: each run's own 8 plants "
         "(its seed), 5 s at dt 5e-4; wall = iterations + compilation.",
         "",
@@ -177,7 +186,8 @@ def main() -> None:
         + f"; training weights {d['settings'].get('weights')} (full settings in the run's gains.json).",
         "",
         f"Held-out: {args.n} perturbed plants (montecarlo.default_uncertainty, seed {args.seed}), "
-        f"{sc.config.t_final:g} s at dt {sc.config.dt:g}; default cost weights; M = {M:g}. Evaluation wall time {wall:.0f} s.",
+        f"{sc.config.t_final:g} s at dt {sc.config.dt:g}; the evaluation cost (default weights, exact peak); "
+        f"M = {M:g}. Evaluation wall time {wall:.0f} s.",
         "",
         "| gains | mean cost | reduction vs paper | mean RMS z1 | RMS z1 / paper's | share with max abs v <= M | "
         "p99 of max abs v | largest max abs v | diverged |",

@@ -244,10 +244,12 @@ def settings_diff(saved: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]
 
 
 def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
-    """Mean cost and its terms, RMS z1 (mean, max), max |v| (max), diverged count over a batch."""
-    j, aux = tune.batch_cost(space)(u, batch, weights)  # cached per gain space: one program per space
+    """Mean cost (exact peak: the evaluation cost, ``tune.CostWeights``) and its terms, the mean
+    training objective (smooth peak, what the optimiser's log shows), RMS z1 (mean, max), max |v|
+    (max), diverged count over a batch."""
+    j, aux = tune.batch_cost(space, exact=True)(u, batch, weights)  # cached per gain space: one program each
     aux = {k: np.asarray(v) for k, v in aux.items()}
-    out: dict[str, Any] = {"cost": float(j)}
+    out: dict[str, Any] = {"cost": float(j), "objective": float(np.mean(aux["objective"]))}
     for k in tune.COST_TERMS:
         out[k] = float(np.mean(aux[k]))
     out["rms_z1"] = float(np.mean(aux["rms_z1"]))
@@ -269,7 +271,7 @@ def nominal_stats(res: Any, sc: Any, weights: Any) -> dict[str, Any]:
     """The cost of one loop (the tuner's rule: a diverged or non-finite loop costs
     ``weights.diverged_cost``) and its terms, RMS and max |z1| on the record grid, RMS z1 from the
     exact integral, max |v| and the divergence flag and time."""
-    j, aux = tune.loop_cost(res, weights, sc.config)
+    j, aux = tune.loop_cost(res, weights, sc.config, exact=True)
     valid = np.asarray(res.valid, bool)
     z1 = np.asarray(res.z1, float)[valid]
     return {
@@ -635,6 +637,8 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
             "tuned_is": "the iterate with the lowest training batch cost seen (TuneState.best_u)",
         },
         "costs": results,
+        "costs_note": "cost: the evaluation cost, its peak term on the exact max |v| (tune.CostWeights); objective: "
+                      "the training objective (the smooth peak) that the optimiser and log.jsonl show",
         "nominal": nominal,
         "observer_warnings": tuned_warnings,
         "baseline_trace": baseline["trace"] if baseline is not None else None,

@@ -50,8 +50,12 @@ class CostWeights:
     where peak_s|v| = s log Σ_k exp(|v_k| / s) is a smooth maximum of |v| over the step grid
     (an upper bound, above max |v| by at most s log(steps); s = ``v_soft``): the sat integral
     barely sees a peak lasting a few steps (the start-up v(0), set by the initial error), this
-    term prices the peak itself, so tuning can keep max |v| <= M (Assumption 4).  <·> is the
-    time average over the horizon (or the late window).  Defaults are scaled so each term but
+    term prices the peak itself, so tuning can keep max |v| <= M (Assumption 4).  The smooth
+    peak is the *training* objective's; an evaluation (``exact=True``: held-out and nominal costs,
+    :mod:`jaxdsc.runs`) prices the exact max |v| instead, w_peak max(max|v| - M, 0)².  The bound's
+    excess grows with the time |v| spends near its peak and with log(steps) (0.4-1.8 on tuned
+    designs over 50 s at dt 2.5e-4), so a loop whose max |v| is 24 can pay the smooth term.
+    <·> is the time average over the horizon (or the late window).  Defaults are scaled so each term but
     the peak is O(1) for the paper's gains (whose start-up peak of 45 on the nominal plant costs
     about 4000; w_peak = 10 makes staying under M worth more than any other term):
     z_ref = 0.006 (RMS z_1 of the paper's gains as simulated here, 0.0059 over 50 s; the paper prints
@@ -81,17 +85,20 @@ class CostWeights:
 COST_TERMS = ("track", "late", "effort", "chatter", "sat", "peak")  # the keys of cost_terms
 
 
-def cost_terms(res: sim.Result, w: CostWeights, t_final: float, transient: float) -> dict[str, Array]:
-    """The weighted terms of J from a Result's integrals (see :class:`CostWeights`)."""
+def cost_terms(res: sim.Result, w: CostWeights, t_final: float, transient: float,
+               exact: bool = False) -> dict[str, Array]:
+    """The weighted terms of J from a Result's integrals (see :class:`CostWeights`).  ``exact``
+    (static): the peak term prices the exact max |v| instead of its smooth upper bound."""
     it = res.integrals
     T = t_final
+    peak_v = it.max_v if exact else w.v_soft * it.lse_v
     return {
         "track": w.track * it.iz1 / (T * w.z_ref**2),
         "late": w.late * it.iz1_late / ((T - transient) * w.z_ref**2),
         "effort": w.effort * it.iv2 / (T * w.v_ref**2),
         "chatter": w.chatter * it.idv2 / (T * w.vdot_ref**2),
         "sat": w.sat * it.ipen / T,
-        "peak": w.peak * jnp.square(jnp.maximum(w.v_soft * it.lse_v - w.v_limit, 0.0)),
+        "peak": w.peak * jnp.square(jnp.maximum(peak_v - w.v_limit, 0.0)),
     }
 
 
@@ -100,17 +107,19 @@ def tracking_cost(
     gains: Gains | None = None,
     weights: CostWeights | None = None,
     adjoint: Adjoint = TAPE,
+    exact: bool = False,
 ) -> tuple[Array, dict[str, Array]]:
     """Cost J of one closed loop (pure; use under jit/grad/vmap).  Returns (J, aux) with the
     terms, ``diverged`` and ``rms_z1``.  A diverged loop costs ``diverged_cost`` (finite,
     constant: its gradient is zero) — see :func:`batch_value_and_grad` for the masking.
-    ``adjoint``: how the scan is differentiated (:mod:`jaxdsc.adjoint`; default ``Tape()``)."""
+    ``adjoint``: how the scan is differentiated (:mod:`jaxdsc.adjoint`; default ``Tape()``);
+    ``exact`` (static): the exact peak instead of the smooth one (:class:`CostWeights`)."""
     w = weights if weights is not None else CostWeights()
     w = as_float(w)
     if gains is not None:
         sc = sc.replace(gains=gains)
     res = sim.simulate(sc, record=(), limits=w.limits, adjoint=adjoint)
-    return loop_cost(res, w, sc.config)
+    return loop_cost(res, w, sc.config, exact)
 
 
 def batch_tracking_cost(
@@ -118,29 +127,36 @@ def batch_tracking_cost(
     gains: Gains | None = None,
     weights: CostWeights | None = None,
     adjoint: Adjoint = TAPE,
+    exact: bool = False,
 ) -> tuple[Array, dict[str, Array]]:
     """:func:`tracking_cost` of every closed loop of a stacked batch (leading axis B) in one
     batch-last scan (:func:`jaxdsc.sim.simulate_batch`): the same numbers as
     ``jax.vmap(tracking_cost)``, faster, and with reverse mode through the ring buffer's custom
-    VJP.  ``gains``: stacked (B, ...) gains or None (the batch's own); ``adjoint``: as
+    VJP.  ``gains``: stacked (B, ...) gains or None (the batch's own); ``adjoint``, ``exact``: as
     :func:`tracking_cost`.  Returns (J (B,), aux)."""
     w = as_float(weights if weights is not None else CostWeights())
     if gains is not None:
         batch = batch.replace(gains=gains)
     res = sim.simulate_batch(batch, record=(), limits=w.limits, adjoint=adjoint)
-    return loop_cost(res, w, batch.config)
+    return loop_cost(res, w, batch.config, exact)
 
 
-def loop_cost(res: sim.Result, w: CostWeights, cfg: SimConfig) -> tuple[Array, dict[str, Array]]:
+def loop_cost(res: sim.Result, w: CostWeights, cfg: SimConfig, exact: bool = False) -> tuple[Array, dict[str, Array]]:
     """J and its aux from a Result's integrals (elementwise: one loop or a batch).  A loop that
     diverged or whose J is not finite costs ``w.diverged_cost``; aux holds the terms
-    (``COST_TERMS``), 'diverged', 'rms_z1' (exact, from the integral) and 'max_v'."""
-    terms = cost_terms(res, w, cfg.t_final, cfg.transient_time)
+    (``COST_TERMS``), 'diverged', 'rms_z1' (exact, from the integral), 'max_v' and 'objective',
+    the training objective of the same loop (J itself unless ``exact``: then J with the smooth
+    peak, to set beside an optimiser's log).  ``exact``: the exact peak (:func:`cost_terms`)."""
+    terms = cost_terms(res, w, cfg.t_final, cfg.transient_time, exact)
     j = sum(terms.values())
     bad = res.diverged | ~jnp.isfinite(j)
     j = jnp.where(bad, w.diverged_cost, j)
+    objective = j
+    if exact:
+        smooth = cost_terms(res, w, cfg.t_final, cfg.transient_time)["peak"]
+        objective = jnp.where(bad | ~jnp.isfinite(smooth), w.diverged_cost, j - terms["peak"] + smooth)
     aux = dict(terms, diverged=bad, rms_z1=jnp.sqrt(res.integrals.iz1 / cfg.t_final),
-               max_v=res.integrals.max_v)
+               max_v=res.integrals.max_v, objective=objective)
     return j, aux
 
 
@@ -455,12 +471,14 @@ def reduce_gradients(j: Array, aux: dict[str, Array], grad: dict[str, Array],
 
 
 @functools.lru_cache(maxsize=32)
-def batch_cost(space: GainSpace) -> Callable[[dict[str, Array], Scenario, CostWeights], tuple[Array, dict]]:
-    """Jitted ``f(u, batch, weights) -> (mean J, per-sample aux)`` (no gradient)."""
+def batch_cost(space: GainSpace, exact: bool = False) -> Callable[[dict[str, Array], Scenario, CostWeights],
+                                                                  tuple[Array, dict]]:
+    """Jitted ``f(u, batch, weights) -> (mean J, per-sample aux)`` (no gradient).  ``exact``: the
+    evaluation cost, with the exact peak (:class:`CostWeights`); False: the training objective."""
 
     def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array]]:
         g = jax.vmap(space.to_gains, in_axes=(None, 0))(u, batch.gains)
-        j, aux = batch_tracking_cost(batch, g, w, DIRECT)
+        j, aux = batch_tracking_cost(batch, g, w, DIRECT, exact)
         return jnp.mean(j), dict(aux, cost=j)
 
     return jax.jit(f)

@@ -120,3 +120,26 @@ def test_smooth_peak_bounds_max_v_and_prices_it():
     # a limit above the peak costs nothing
     w = scenario.as_float(tune.CostWeights(v_limit=1e3))
     assert float(tune.tracking_cost(sc, weights=w, adjoint=jaxdsc.Direct())[1]["peak"]) == 0.0
+
+
+def test_exact_peak_prices_max_v_and_the_objective_keeps_the_smooth_one():
+    """The evaluation cost (exact=True) prices max|v| itself; between max|v| and its smooth bound it is
+    0 while the training objective is not, and the two differ only in the peak term."""
+    sc = scenario.as_float(_short(0.2, 1e-3))
+    soft = 5.0  # wide enough to put a limit between max|v| (the start-up spike) and its smooth bound
+    res = jaxdsc.sim.simulate(sc, record=(), limits=tune.CostWeights(v_soft=soft).limits)
+    vmax, bound = float(res.integrals.max_v), soft * float(res.integrals.lse_v)
+    assert bound > vmax + 1.0
+    for limit, priced in ((vmax - 1.0, True), ((vmax + bound) / 2, False)):
+        w = scenario.as_float(tune.CostWeights(v_limit=limit, v_soft=soft))
+        res = jaxdsc.sim.simulate(sc, record=(), limits=w.limits)
+        j, aux = tune.loop_cost(res, w, sc.config, exact=True)
+        js, auxs = tune.loop_cost(res, w, sc.config)
+        assert float(aux["peak"]) == pytest.approx(float(w.peak) * max(vmax - limit, 0.0) ** 2, rel=1e-4)
+        assert (float(aux["peak"]) > 0) == priced and float(auxs["peak"]) > float(aux["peak"])
+        assert float(aux["objective"]) == pytest.approx(float(js), rel=1e-6)
+        assert float(auxs["objective"]) == float(js)
+        assert float(j) == pytest.approx(float(js) - float(auxs["peak"]) + float(aux["peak"]), rel=1e-6)
+        for k in tune.COST_TERMS:
+            if k != "peak":
+                assert float(aux[k]) == float(auxs[k])

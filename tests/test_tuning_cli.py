@@ -82,9 +82,12 @@ def test_outputs_and_gains_json(full_run: Path) -> None:
             assert math.isfinite(m["cost"]) and m["cost"] > 0
             assert m["rms_z1"] > 0 and m["max_v"] > 0 and m["n"] == 2
             assert set(m) >= {"track", "late", "effort", "chatter", "sat", "peak", "n_diverged"}
-    # the evaluation of the tuned gains on the training batch reproduces the best training cost
-    assert d["costs"]["train"]["tuned"]["cost"] == pytest.approx(opt["best_train_cost"], rel=1e-3)
-    assert d["costs"]["train"]["tuned"]["cost"] <= d["costs"]["train"]["paper"]["cost"] * (1 + 1e-6)
+    # the evaluation of the tuned gains on the training batch reproduces the best training objective
+    assert d["costs"]["train"]["tuned"]["objective"] == pytest.approx(opt["best_train_cost"], rel=1e-3)
+    assert d["costs"]["train"]["tuned"]["objective"] <= d["costs"]["train"]["paper"]["objective"] * (1 + 1e-6)
+    for split in ("train", "heldout"):  # the evaluation cost prices the exact peak: never above the objective
+        for m in d["costs"][split].values():
+            assert m["cost"] <= m["objective"] * (1 + 1e-6)
     for label in ("paper", "tuned"):
         assert set(d["nominal"][label]) >= {"cost", "chatter", "rms_z1", "max_v", "diverged"}
 
@@ -209,7 +212,7 @@ def test_init_fine_tunes_from_an_earlier_run(full_run: Path, tmp_path: Path,
         # other programs (large for the paper's chaotic start-up: its J is ~1e5)
         assert d["costs"][data]["paper"]["cost"] == pytest.approx(full["costs"][data]["paper"]["cost"], rel=1e-3)
         assert d["costs"][data]["start"]["cost"] == pytest.approx(full["costs"][data]["tuned"]["cost"], rel=1e-4)
-    assert first["cost"] == pytest.approx(full["costs"]["train"]["tuned"]["cost"], rel=1e-4)
+    assert first["cost"] == pytest.approx(full["costs"]["train"]["tuned"]["objective"], rel=1e-4)
     # the starting gains define the iterates: resuming without (or with other) --init is refused
     assert cli.main([*TINY, "--iters", "2", "--resume", "--out", str(out)]) == 2
     assert "init" in capsys.readouterr().err

@@ -99,7 +99,8 @@ def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, sect
                                                               ("--popsize", st.get("method_options", {}).get("popsize")),
                                                               ("--v-limit", st.get("weights", {}).get("v_limit")))
                              if v is not None and v != DEFAULTS.get(flag)))
-            train = f"{d['costs']['train']['tuned']['cost']:.4g}"
+            tt = d["costs"]["train"]["tuned"]  # the training objective (runs before 2026-12-21 record it as cost)
+            train = f"{tt.get('objective', tt['cost']):.4g}"
             its = f"{opt['iterations']} ({opt['stopped_by']})"
             if "wall_s_iterations" in opt:  # runs written before the wall-clock bookkeeping have no times
                 its += f", {opt['wall_s_iterations']:.0f} s + {opt['compile_s']:.0f} s"

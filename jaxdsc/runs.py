@@ -247,7 +247,7 @@ def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
     """Mean cost (exact peak: the evaluation cost, ``tune.CostWeights``) and its terms, the mean
     training objective (smooth peak, what the optimiser's log shows), RMS z1 (mean, max), max |v|
     (max), diverged count over a batch."""
-    j, aux = tune.batch_cost(space, exact=True)(u, batch, weights)  # cached per gain space: one program each
+    j, aux = tune.batch_cost(space, exact=True)(u, batch, weights)  # the optimiser's compiled program
     aux = {k: np.asarray(v) for k, v in aux.items()}
     out: dict[str, Any] = {"cost": float(j), "objective": float(np.mean(aux["objective"]))}
     for k in tune.COST_TERMS:

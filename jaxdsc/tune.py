@@ -471,17 +471,33 @@ def reduce_gradients(j: Array, aux: dict[str, Array], grad: dict[str, Array],
 
 
 @functools.lru_cache(maxsize=32)
-def batch_cost(space: GainSpace, exact: bool = False) -> Callable[[dict[str, Array], Scenario, CostWeights],
-                                                                  tuple[Array, dict]]:
-    """Jitted ``f(u, batch, weights) -> (mean J, per-sample aux)`` (no gradient).  ``exact``: the
-    evaluation cost, with the exact peak (:class:`CostWeights`); False: the training objective."""
+def _batch_costs(space: GainSpace) -> Callable[[dict[str, Array], Scenario, CostWeights], tuple]:
+    """One compiled program for both costs of :func:`batch_cost` from one simulation: ((mean J,
+    aux) of the training objective, (mean J, aux) of the evaluation cost)."""
 
-    def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array]]:
+    def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple:
+        w = as_float(w)
         g = jax.vmap(space.to_gains, in_axes=(None, 0))(u, batch.gains)
-        j, aux = batch_tracking_cost(batch, g, w, DIRECT, exact)
-        return jnp.mean(j), dict(aux, cost=j)
+        res = sim.simulate_batch(batch.replace(gains=g), record=(), limits=w.limits, adjoint=DIRECT)
+        costs = (loop_cost(res, w, batch.config, exact) for exact in (False, True))
+        return tuple((jnp.mean(j), dict(aux, cost=j)) for j, aux in costs)
 
     return jax.jit(f)
+
+
+@functools.lru_cache(maxsize=64)
+def batch_cost(space: GainSpace, exact: bool = False) -> Callable[[dict[str, Array], Scenario, CostWeights],
+                                                                  tuple[Array, dict]]:
+    """``f(u, batch, weights) -> (mean J, per-sample aux)`` (no gradient, jitted).  ``exact``: the
+    evaluation cost, with the exact peak (:class:`CostWeights`); False: the training objective.
+    Both come from one compiled program (:func:`_batch_costs`), so scoring a design after tuning
+    compiles nothing new."""
+    program = _batch_costs(space)
+
+    def f(u: dict[str, Array], batch: Scenario, w: CostWeights) -> tuple[Array, dict[str, Array]]:
+        return program(u, batch, w)[int(exact)]
+
+    return f
 
 
 @functools.lru_cache(maxsize=32)

@@ -66,7 +66,7 @@ def _design(doc: dict, fields: dict, sc: jaxdsc.Scenario, where: str) -> jaxdsc.
                                    sc, where).gains
 
 
-DEFAULTS = {"--batch": 8, "--v-limit": 25.0}  # the CLI's, left out of the method column
+DEFAULTS = {"--batch": 8, "--horizon": 5.0, "--patience": 20, "--v-limit": 25.0}  # the CLI's, left out of the method column
 
 
 def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, section: str) -> None:
@@ -91,11 +91,13 @@ def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, sect
             method = runs.method_of(st)
             # runs written before the method bookkeeping record no d: count the tuned scalars (gains only)
             dim = opt.get("d") or sum(int(np.size(d["tuned"][k])) for k in d["tuned_names"])
-            how = (f"{method}, d = {dim}, seed {st['seed']}"
+            mseed = st.get("method_options", {}).get("seed", st["seed"])
+            how = (f"{method}, d = {dim}, seed {st['seed']}" + (f", --method-seed {mseed}" if mseed != st["seed"] else "")
                    + (f", lr {st['lr']}" if method == "adam" else "")
                    + (f", smooth {st['smooth']}" if st.get("smooth") else "")
                    + (", from --init" if st.get("init") else "")
-                   + "".join(f", {flag} {v}" for flag, v in (("--batch", st.get("batch")),
+                   + "".join(f", {flag} {v}" for flag, v in (("--batch", st.get("batch")), ("--horizon", st.get("horizon")),
+                                                              ("--patience", st.get("patience")),
                                                               ("--popsize", st.get("method_options", {}).get("popsize")),
                                                               ("--v-limit", st.get("weights", {}).get("v_limit")))
                              if v is not None and v != DEFAULTS.get(flag)))
@@ -117,8 +119,8 @@ def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, sect
         f"Held-out: {len(seeds)} samples of {n} perturbed plants (montecarlo.default_uncertainty, seeds "
         f"{', '.join(map(str, seeds))}), {sc.config.t_final:g} s at dt {sc.config.dt:g}; the evaluation cost "
         "(default weights, the peak term on the exact max|v|; docs/methods.md); every "
-        f"design on the same plants. Evaluation wall time {wall:.0f} s. Training: each run's own 8 plants "
-        "(its seed), 5 s at dt 5e-4; wall = iterations + compilation.",
+        f"design on the same plants. Evaluation wall time {wall:.0f} s. Training: each run's own plants "
+        "(its seed; 8 over 5 s at dt 5e-4 unless the method column says otherwise); wall = iterations + compilation.",
         "",
         "| run | method | training cost | iterations (stop), wall | held-out mean cost | RMS z1 ÷ paper's | "
         "share max abs v <= 25 | p99 max abs v | diverged |",

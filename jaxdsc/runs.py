@@ -50,7 +50,7 @@ RECORD = ("t", "z1", "v", "valid")
 # Settings that define the sequence of iterates: a resumed run must match them exactly.
 TRAIN_KEYS = ("preset", "batch", "horizon", "dt", "seed", "weights", "tune", "lr", "mode", "objective", "patience",
               "schedule_iters", "clip", "heldout_seed_offset", "init", "method", "method_options", "budget_s",
-              "per_rule", "controller")
+              "per_rule", "controller", "smooth", "v_margin")
 
 
 class RunError(ValueError):
@@ -243,13 +243,15 @@ def settings_diff(saved: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]
 # ----------------------------------------------------------------------------------------------
 
 
-def evaluate(space: Any, u: Any, batch: Any, weights: Any) -> dict[str, Any]:
+def evaluate(space: Any, u: Any, batch: Any, weights: Any, train_weights: Any = None) -> dict[str, Any]:
     """Mean cost (exact peak: the evaluation cost, ``tune.CostWeights``) and its terms, the mean
-    training objective (smooth peak, what the optimiser's log shows), RMS z1 (mean, max), max |v|
-    (max), diverged count over a batch."""
+    training objective (smooth peak, what the optimiser's log shows; with ``train_weights`` when
+    they differ, e.g. a training margin), RMS z1 (mean, max), max |v| (max), diverged count over a batch."""
     j, aux = tune.batch_cost(space, exact=True)(u, batch, weights)  # the optimiser's compiled program
     aux = {k: np.asarray(v) for k, v in aux.items()}
-    out: dict[str, Any] = {"cost": float(j), "objective": float(np.mean(aux["objective"]))}
+    objective = (np.mean(aux["objective"]) if train_weights is None or train_weights is weights
+                 else tune.batch_cost(space)(u, batch, train_weights)[0])  # same program, other M
+    out: dict[str, Any] = {"cost": float(j), "objective": float(objective)}
     for k in tune.COST_TERMS:
         out[k] = float(np.mean(aux[k]))
     out["rms_z1"] = float(np.mean(aux["rms_z1"]))
@@ -428,7 +430,12 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
 
     preset, seed, batch_n = settings["preset"], settings["seed"], settings["batch"]
     space = tune.GainSpace(names=tuple(settings["tune"]), per_rule=bool(settings.get("per_rule", False)))
-    weights = tune.CostWeights(**settings["weights"])
+    weights = tune.CostWeights(**settings["weights"])  # the evaluation's
+    margin = float(settings.get("v_margin", 0.0))
+    if not 0.0 <= margin < float(weights.v_limit):
+        raise RunError(f"--v-margin must be in [0, --v-limit {float(weights.v_limit):g}) (got {margin:g})")
+    # the optimiser's: a training margin keeps the tuned peak below M - margin on the training plants
+    train_w = weights if margin == 0 else weights.replace(v_limit=float(weights.v_limit) - margin)
     train_sc = scenario_for(settings, settings["dt"], settings["horizon"], seed, "training scenario")
     paper_gains = train_sc.gains
     init_filled: tuple[str, ...] = ()
@@ -504,7 +511,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
         say(f"optimising {', '.join(space.names)} (d = {space.size(u0)}) with {method_of(settings)} ({how}), "
             f"iterations {state.it + 1}..{iters}" + (f", budget {budget_s:g} s" if budget_s else "") + "; compiling first")
     try:
-        state = tune.optimize(space, train_b, weights, iters, state=state, patience=patience, callback=checkpoint,
+        state = tune.optimize(space, train_b, train_w, iters, state=state, patience=patience, callback=checkpoint,
                               method=method, budget_s=budget_s)
     except KeyboardInterrupt:
         raise Interrupted(ck_path, saved_it[0]) from None
@@ -525,12 +532,12 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
     # ---- baseline ---------------------------------------------------------------------------
     baseline = None
     t0 = time.perf_counter()
-    start_train = evaluate(space, u0, train_b, weights)  # also compiles the batch cost before timing the baseline
+    start_train = evaluate(space, u0, train_b, weights, train_w)  # also compiles the batch cost before timing the baseline
     eval_wall_paper = time.perf_counter() - t0
     t0 = time.perf_counter()
     if ev.baseline:
         say(f"random-search baseline: {state.it} batch-cost evaluations ...")
-        rs_u, rs_trace = tune.random_search(space, train_b, weights, base_gains, n_evals=state.it, seed=seed)
+        rs_u, rs_trace = tune.random_search(space, train_b, train_w, base_gains, n_evals=state.it, seed=seed)
         baseline = {"u": rs_u, "trace": [float(x) for x in rs_trace], "gains": space.to_gains(rs_u, base_gains)}
     baseline_wall = time.perf_counter() - t0
 
@@ -556,11 +563,11 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
     for label, u in designs.items():
         if u is None:
             none = tune.GainSpace(names=())
-            results["train"][label] = evaluate(none, {}, _with_gains(train_b, paper_gains), weights)
-            results["heldout"][label] = evaluate(none, {}, _with_gains(heldout, paper_gains), weights)
+            results["train"][label] = evaluate(none, {}, _with_gains(train_b, paper_gains), weights, train_w)
+            results["heldout"][label] = evaluate(none, {}, _with_gains(heldout, paper_gains), weights, train_w)
             continue
-        results["train"][label] = start_train if u is u0 else evaluate(space, u, train_b, weights)
-        results["heldout"][label] = evaluate(space, u, heldout, weights)
+        results["train"][label] = start_train if u is u0 else evaluate(space, u, train_b, weights, train_w)
+        results["heldout"][label] = evaluate(space, u, heldout, weights, train_w)
     gains_of = {"paper": paper_gains, **({"start": base_gains} if "init" in settings else {}), "tuned": tuned_gains}
     if baseline is not None:
         gains_of["baseline"] = baseline["gains"]
@@ -638,7 +645,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
         },
         "costs": results,
         "costs_note": "cost: the evaluation cost, its peak term on the exact max |v| (tune.CostWeights); objective: "
-                      "the training objective (the smooth peak) that the optimiser and log.jsonl show",
+                      "the training objective (the smooth peak, above M - v_margin) that the optimiser and log.jsonl show",
         "nominal": nominal,
         "observer_warnings": tuned_warnings,
         "baseline_trace": baseline["trace"] if baseline is not None else None,

@@ -570,13 +570,15 @@ def test_cli_sigint_exits_130_with_the_resume_hint(tmp_path):
     import time
 
     out = tmp_path / "o"
-    cmd = [sys.executable, str(ROOT / "tuning" / "monte_carlo.py"), "--n", "3000", "--chunk", "1", "--t-final",
+    # a user's terminal delivers SIGINT; a shell's background job (e.g. `bash .ci/run &`) ignores it, and
+    # a Python started with SIGINT ignored keeps ignoring it: the child restores Python's handler, then runs
+    # the command (a wrapper, not preexec_fn, which would fork this multithreaded JAX process)
+    wrap = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')")
+    cmd = [sys.executable, "-c", wrap, str(ROOT / "tuning" / "monte_carlo.py"), "--n", "3000", "--chunk", "1", "--t-final",
            str(T_FINAL), "--dt", str(DT), "--envelope-dt", "0.01", "--keep-worst", "0", "--keep-random", "0",
            "--cpu-devices", "1", "-q", "--out", str(out)]
-    # a user's terminal delivers SIGINT; a shell's background job (e.g. `bash .ci/run &`) ignores it, and
-    # a Python started with SIGINT ignored keeps ignoring it: give the child the default disposition
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 300
         while not (out / "checkpoint.npz").exists():

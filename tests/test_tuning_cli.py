@@ -110,6 +110,29 @@ def test_outputs_and_gains_json(full_run: Path) -> None:
     assert ck["state"]["it"] == 3 and len(ck["log"]) == 3
 
 
+def test_training_margin_trains_on_m_minus_d_and_scores_on_m(full_run: Path, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """--v-margin D (default 2): the optimiser's cost is the one of M - D, the held-out and nominal
+    scores keep M.  So the default run follows exactly the iterates of --v-margin 0 --v-limit 23,
+    whose scores are on M = 23 instead."""
+    out = tmp_path / "m23"
+    assert cli.main([*TINY, "--iters", "3", "--v-margin", "0", "--v-limit", "23", "--out", str(out)]) == 0
+    full, m23 = _json(full_run / "gains.json"), _json(out / "gains.json")
+    assert full["settings"]["v_margin"] == 2.0 and "v_margin" not in m23["settings"]
+    assert [r["cost"] for r in _log(full_run / "log.jsonl")] == [r["cost"] for r in _log(out / "log.jsonl")]
+    for split in ("train", "heldout"):
+        for label in ("paper", "tuned"):
+            a, b = full["costs"][split][label], m23["costs"][split][label]
+            assert a["objective"] == pytest.approx(b["objective"], rel=1e-6)  # both on M - D = 23
+            assert a["cost"] < b["cost"]  # scored on M = 25 against M = 23 (the paper's max|v| is far above both)
+    assert full["nominal"]["paper"]["cost"] < m23["nominal"]["paper"]["cost"]
+    # a margin that leaves no limit is refused; so is a resume with another margin, naming it
+    assert cli.main([*TINY, "--iters", "3", "--v-margin", "25", "--out", str(tmp_path / "bad")]) == 2
+    assert "--v-margin must be in [0, --v-limit 25)" in capsys.readouterr().err
+    assert cli.main([*TINY, "--iters", "3", "--v-margin", "1", "--resume", "--out", str(full_run)]) == 2
+    assert "v_margin: checkpoint 2.0, now 1.0" in capsys.readouterr().err
+
+
 def test_resume_after_growing_iters_matches_uninterrupted(full_run: Path, tmp_path: Path) -> None:
     # "interrupted" after 2 iterations; the schedule length is fixed at the final 3 up front
     assert cli.main([*TINY, "--iters", "2", "--schedule-iters", "3", "--out", str(tmp_path)]) == 0
@@ -189,12 +212,16 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
     for opt in ("--preset", "--iters", "--batch", "--horizon", "--dt", "--eval-horizon", "--eval-dt", "--eval-batch",
                 "--seed", "--w-track", "--w-late", "--w-effort", "--w-chatter", "--w-sat", "--w-peak", "--v-limit",
                 "--v-soft", "--tune", "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet",
-                "--schedule-iters", "--init"):
+                "--schedule-iters", "--init", "--method-seed", "--v-margin"):
         assert opt in text, opt
     # the defaults a new user gets: the setting benchmarks/RESULTS.md "defaults" measured as reproducible
     args = cli.build_parser().parse_args([])
     assert args.method == "cmaes" and args.controller == "dsc" and args.tune is None
     assert cli.default_tune(args.controller) == cli.DEFAULT_TUNE and "rules" in cli.DEFAULT_TUNE and "K" in cli.DEFAULT_TUNE
+    # --method-seed restarts the search on the same plants; by default it follows --seed
+    assert cli._train_settings(cli.build_parser().parse_args(["--seed", "3"]))["method_options"]["seed"] == 3
+    s = cli._train_settings(cli.build_parser().parse_args(["--seed", "3", "--method-seed", "7"]))
+    assert s["seed"] == 3 and s["method_options"]["seed"] == 7
 
 
 def test_init_fine_tunes_from_an_earlier_run(full_run: Path, tmp_path: Path,

@@ -36,10 +36,8 @@ from jaxdsc.tune import DEFAULT_TUNED
 
 PROG = "optimize_gains.py"
 METHODS = ("adam", "lbfgs", "cmaes", "random")
-# The defaults follow benchmarks/RESULTS.md "defaults" (docs/methods.md "The CLI's defaults"): CMA-ES on the
-# gains, K and the shared rule base (d = 26 for yue2017) had no blow-up after its best generation, gave the
-# same design bit for bit on two CPUs and finished first; Adam (on the smoothed surrogate) crossed the peak
-# penalty's wall again and again.  Held-out costs still vary across seeds for every method (7x for CMA-ES).
+# The defaults follow benchmarks/RESULTS.md "defaults-m23p50" (docs/methods.md "The CLI's defaults"): CMA-ES on
+# the gains, K and the rule base with a 2-unit training margin, <= 250 generations, patience 50.
 DEFAULT_METHOD = "cmaes"
 DEFAULT_TUNE = DEFAULT_TUNED + ("K", "rules")  # the library's default gains, the observer gain and the rule base
 CONTROLLERS = ("dsc", "backstepping", "pid")
@@ -48,7 +46,6 @@ CONTROLLERS = ("dsc", "backstepping", "pid")
 def default_tune(controller: str) -> tuple[str, ...]:
     """--tune's default for --controller (jaxdsc.tune.default_names)."""
     from jaxdsc import tune
-
     return tune.default_names(controller)
 
 
@@ -64,9 +61,7 @@ WEIGHT_OPTIONS = {"w_track": "track", "w_late": "late", "w_effort": "effort", "w
 SettingsError = runs.RunError  # a problem with the options, the checkpoint or a gains file (exit status 2)
 
 
-# ----------------------------------------------------------------------------------------------
-# argument parsing
-# ----------------------------------------------------------------------------------------------
+# ---- argument parsing ------------------------------------------------------------------------
 
 
 def _smooth_widths(text: str) -> tuple[float, float]:
@@ -116,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
             f"settings, versions, timestamps, simulation counts), {FIG_TRACKING} and {FIG_CONTROL} (nominal "
             "plant, eval horizon, paper vs tuned).  "
             "Resuming: --resume continues from the checkpoint's iteration and refuses if a setting that "
-            "defines the iterates differs (preset, batch, horizon, dt, seed, weights, --tune, lr, mode, "
+            "defines the iterates differs (preset, batch, horizon, dt, seed, weights, v-margin, --tune, lr, mode, "
             "patience, schedule-iters); --iters may grow; --eval-* and --baseline may change.  "
             f"Examples: python tuning/{PROG} --out runs/tune (the defaults); python tuning/{PROG} --method adam "
             "--smooth 0,0.05 --lr 1 --out runs/adam (the gradient on the smoothed surrogate)"
@@ -166,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of max(peak|v| - M, 0)^2, peak|v| a smooth maximum of |v| over the run")
     c.add_argument("--v-limit", type=_positive_float, default=float(w.v_limit), metavar="M",
                    help="M of the saturation and peak penalties (Assumption 4)")
+    c.add_argument("--v-margin", type=_nonneg_float, default=2.0, metavar="D",
+                   help="training margin: the optimiser's cost uses M - D; held-out and nominal scores keep M")
     c.add_argument("--v-soft", type=_positive_float, default=float(w.v_soft), metavar="S",
                    help="softness of the smooth maximum: s log sum exp(|v_k|/s), at most s log(steps) above max|v|")
 
@@ -178,8 +175,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "the run also stops at --iters or by --patience")
     o.add_argument("--sigma0", type=_positive_float, default=0.5, help="CMA-ES initial step size / (1+1)-ES scale, in u")
     o.add_argument("--popsize", type=_positive_int, default=None, help="CMA-ES population (default 4 + 3 ln d)")
+    o.add_argument("--method-seed", type=int, default=None, metavar="N",
+                   help="seed of the CMA-ES / (1+1)-ES random stream (default --seed): a restart on the same plants")
     o.add_argument("--per-rule", action="store_true", help="tune gamma and sigma_theta per rule, (n, Q)")
-    o.add_argument("--iters", type=_positive_int, default=100, metavar="N",
+    o.add_argument("--iters", type=_positive_int, default=250, metavar="N",
                    help="stop after N iterations (CMA-ES: generations; may grow on --resume)")
     o.add_argument("--lr", type=_positive_float, default=0.1, help="peak learning rate (warmup-cosine schedule)")
     o.add_argument("--schedule-iters", type=_positive_int, default=None, metavar="N",
@@ -195,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adam: take the gradient on a smoothed surrogate of the training cost (widths of the "
                         "backlash reversals in v/s and of the c-hat projection gate; tune.Gradient.smooth_vdot, "
                         "smooth_chat); the cost reported and the best iterate stay the exact model's")
-    o.add_argument("--patience", type=_positive_int, default=20, metavar="N",
+    o.add_argument("--patience", type=_positive_int, default=50, metavar="N",
                    help="early stop after N iterations without a 0.1%% improvement of the best batch cost")
     o.add_argument("--init", type=Path, default=None, metavar="GAINS_JSON",
                    help="start from the tuned gains of an earlier run (its gains.json, or the folder holding it) "
@@ -224,9 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# ----------------------------------------------------------------------------------------------
-# progress, settings, main
-# ----------------------------------------------------------------------------------------------
+# ---- progress, settings, main ----------------------------------------------------------------
 
 
 class Progress:
@@ -286,6 +283,7 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
         **({"method": args.method, "method_options": _method_options(args)} if args.method != "adam" else {}),
         **({"budget_s": args.budget_s} if args.budget_s is not None else {}),
         **({"per_rule": True} if args.per_rule else {}),
+        **({"v_margin": args.v_margin} if args.v_margin else {}),
         **({"smooth": list(args.smooth)} if args.smooth is not None else {}),
         **({"controller": args.controller} if args.controller != "dsc" else {}),
     }
@@ -295,10 +293,11 @@ def _method_options(args: argparse.Namespace) -> dict[str, Any]:
     """Keyword arguments of tune.make_method for a non-Adam method."""
     if args.smooth is not None:
         raise SettingsError("--smooth applies to --method adam only (a gradient on the smoothed surrogate)")
+    seed = args.seed if args.method_seed is None else args.method_seed
     if args.method == "cmaes":
-        return {"sigma0": args.sigma0, "popsize": args.popsize, "seed": args.seed}
+        return {"sigma0": args.sigma0, "popsize": args.popsize, "seed": seed}
     if args.method == "random":
-        return {"scale": args.sigma0, "seed": args.seed}
+        return {"scale": args.sigma0, "seed": seed}
     if args.objective not in ("mean", "log"):
         raise SettingsError("--method lbfgs needs --objective mean or log (its line search needs a value)")
     return {"objective": args.objective, "mode": args.mode}

@@ -66,7 +66,8 @@ def _design(doc: dict, fields: dict, sc: jaxdsc.Scenario, where: str) -> jaxdsc.
                                    sc, where).gains
 
 
-DEFAULTS = {"--batch": 8, "--horizon": 5.0, "--patience": 20, "--v-limit": 25.0}  # the CLI's, left out of the method column
+# the CLI's (tuning/optimize_gains.py), left out of the method column
+DEFAULTS = {"--batch": 8, "--horizon": 5.0, "--iters": 250, "--patience": 50, "--v-limit": 25.0, "--v-margin": 2.0}
 
 
 def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, section: str) -> None:
@@ -97,7 +98,9 @@ def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, sect
                    + (f", smooth {st['smooth']}" if st.get("smooth") else "")
                    + (", from --init" if st.get("init") else "")
                    + "".join(f", {flag} {v}" for flag, v in (("--batch", st.get("batch")), ("--horizon", st.get("horizon")),
+                                                              ("--iters", st.get("iters")),
                                                               ("--patience", st.get("patience")),
+                                                              ("--v-margin", st.get("v_margin", 0.0)),
                                                               ("--popsize", st.get("method_options", {}).get("popsize")),
                                                               ("--v-limit", st.get("weights", {}).get("v_limit")))
                              if v is not None and v != DEFAULTS.get(flag)))

@@ -214,9 +214,10 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
                 "--v-soft", "--tune", "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet",
                 "--schedule-iters", "--init", "--method-seed", "--v-margin"):
         assert opt in text, opt
-    # the defaults a new user gets: the setting benchmarks/RESULTS.md "defaults" measured as reproducible
+    # the defaults a new user gets: the setting of benchmarks/RESULTS.md "defaults-m23p50"
     args = cli.build_parser().parse_args([])
     assert args.method == "cmaes" and args.controller == "dsc" and args.tune is None
+    assert (args.v_margin, args.iters, args.patience) == (2.0, 250, 50)
     assert cli.default_tune(args.controller) == cli.DEFAULT_TUNE and "rules" in cli.DEFAULT_TUNE and "K" in cli.DEFAULT_TUNE
     # --method-seed restarts the search on the same plants; by default it follows --seed
     assert cli._train_settings(cli.build_parser().parse_args(["--seed", "3"]))["method_options"]["seed"] == 3

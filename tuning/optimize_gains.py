@@ -5,8 +5,8 @@
 
 A thin command over :func:`jaxdsc.runs.train`: the options become the run's ``settings`` and the
 evaluation settings; the library samples the training plants, runs ``tune.optimize`` (CMA-ES by
-default on the gains, K and the shared rule base, ``DEFAULT_METHOD`` / ``DEFAULT_TUNE``: the setting
-benchmarks/RESULTS.md "defaults" measured as stable and reproducible), checkpoints after every
+default on the gains, K and the shared rule base, ``DEFAULT_METHOD`` / ``DEFAULT_TUNE``, with a training
+margin: benchmarks/RESULTS.md "defaults-m23p50"), checkpoints after every
 iteration, evaluates the paper's and the tuned design on the training, held-out and nominal plants
 and writes gains.json and two figures, every file atomically, one writer per ``--out``.
 

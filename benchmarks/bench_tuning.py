@@ -13,6 +13,7 @@ method needed to reach the baseline's final training cost.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import time
 from pathlib import Path
@@ -66,14 +67,22 @@ def _design(doc: dict, fields: dict, sc: jaxdsc.Scenario, where: str) -> jaxdsc.
                                    sc, where).gains
 
 
-# the CLI's (tuning/optimize_gains.py), left out of the method column
-DEFAULTS = {"--batch": 8, "--horizon": 5.0, "--iters": 250, "--patience": 50, "--v-limit": 25.0, "--v-margin": 2.0}
+def _cli_defaults() -> dict[str, float]:
+    """The tuning CLI's defaults of the flags the method column shows (read from its parser, so they
+    cannot drift from it); a flag at its default is left out of the column."""
+    spec = importlib.util.spec_from_file_location("optimize_gains", Path(__file__).parents[1] / "tuning" / "optimize_gains.py")
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    a = cli.build_parser().parse_args([])
+    return {"--batch": a.batch, "--horizon": a.horizon, "--iters": a.iters, "--patience": a.patience,
+            "--v-limit": a.v_limit, "--v-margin": a.v_margin}
 
 
 def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, section: str) -> None:
     """One row per run folder (its tuned design; the paper's gains once), each on the same held-out
     samples: the evidence table behind the CLI's defaults."""
     docs = {r: runs.load_run(r, "--compare") for r in run_dirs}
+    defaults = _cli_defaults()
     presets_used = {d["preset"] for d in docs.values()}
     if len(presets_used) != 1:
         raise SystemExit(f"--compare: runs of different presets {sorted(presets_used)}")
@@ -103,7 +112,7 @@ def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, sect
                                                               ("--v-margin", st.get("v_margin", 0.0)),
                                                               ("--popsize", st.get("method_options", {}).get("popsize")),
                                                               ("--v-limit", st.get("weights", {}).get("v_limit")))
-                             if v is not None and v != DEFAULTS.get(flag)))
+                             if v is not None and v != defaults.get(flag)))
             tt = d["costs"]["train"]["tuned"]  # the training objective (runs before 2026-12-21 record it as cost)
             train = f"{tt.get('objective', tt['cost']):.4g}"
             its = f"{opt['iterations']} ({opt['stopped_by']})"

@@ -176,23 +176,49 @@ def test_vmap_equals_loop_and_batch_last(c):
             np.testing.assert_allclose(np.asarray(res.v[i]), np.asarray(r.v), rtol=2e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("c,names", [("backstepping", ("lam", "gamma", "sigma_eps", "K")),
+BACKSTEPPING_NAMES = ("lam", "gamma", "sigma_eps", "K")
+
+
+def _cost_of_unconstrained(c, names, adjoint):
+    """(f(u) = the tracking cost of controller ``c`` over 0.1 s at dt = 1 ms, u0): float64 inside
+    ``jax.enable_x64``."""
+    sc = presets.yue2017(controller=c, t_final=0.1, dt=1e-3)
+    if c == "backstepping":  # the paper's λ = 300 exactly differentiated is too stiff for dt = 1 ms
+        sc = sc.replace(gains=sc.gains.replace(lam=jnp.asarray([20.0, 20.0])))
+    sc = scenario.as_float(sc)
+    space = tune.GainSpace(names=names)
+    space.check(scenario.stack([sc]))
+    w = scenario.as_float(tune.CostWeights())
+
+    def f(u):
+        return tune.tracking_cost(sc, space.to_gains(u, sc.gains), w, adjoint)[0]
+
+    return f, space.to_unconstrained(sc.gains)
+
+
+def test_backstepping_directional_derivative_matches_central_differences_float64():
+    """Forward mode through backstepping (whose α̇ is itself a derivative by AD) along one random
+    direction of all its gains at once vs a central difference, float64, 0.1 s.  The cheap check of
+    the default suite (one jvp compile instead of a tape gradient's ~80 s); the per-gain reverse-mode
+    check below runs with -m slow."""
+    with jax.enable_x64(True):
+        f, u0 = _cost_of_unconstrained("backstepping", BACKSTEPPING_NAMES, jaxdsc.Direct())
+        keys = jax.random.split(jax.random.PRNGKey(0), len(u0))
+        d = {k: jax.random.normal(key, jnp.shape(v), jnp.float64) for key, (k, v) in zip(keys, sorted(u0.items()), strict=True)}
+        _, dj = jax.jit(lambda u, d: jax.jvp(f, (u,), (d,)))(u0, d)
+        fj = jax.jit(f)
+        eps = 1e-6
+        fd = (fj({k: u0[k] + eps * d[k] for k in u0}) - fj({k: u0[k] - eps * d[k] for k in u0})) / (2 * eps)
+        assert abs(float(fd)) > 1e-3  # the direction moves the cost: the comparison is not 0 == 0
+        assert abs(float(dj) - float(fd)) <= 1e-4 * max(1.0, abs(float(fd))), (float(dj), float(fd))
+
+
+@pytest.mark.parametrize("c,names", [pytest.param("backstepping", BACKSTEPPING_NAMES, marks=pytest.mark.slow),
                                      ("pid", ("kp", "ki", "kd", "tf", "kaw"))])
 def test_grad_matches_central_differences_float64(c, names):
     """Reverse mode (the tape) through each controller vs central differences, float64, 0.1 s."""
     with jax.enable_x64(True):
-        sc = presets.yue2017(controller=c, t_final=0.1, dt=1e-3)
-        if c == "backstepping":  # the paper's λ = 300 exactly differentiated is too stiff for dt = 1 ms
-            sc = sc.replace(gains=sc.gains.replace(lam=jnp.asarray([20.0, 20.0])))
-        sc = scenario.as_float(sc)
-        space = tune.GainSpace(names=names)
-        space.check(scenario.stack([sc]))
-        w = scenario.as_float(tune.CostWeights())
-
-        def f(u):
-            return tune.tracking_cost(sc, space.to_gains(u, sc.gains), w, jaxdsc.Tape())[0]
-
-        u0 = space.to_unconstrained(sc.gains)
+        f, u0 = _cost_of_unconstrained(c, names, jaxdsc.Tape())
         g = jax.jit(jax.grad(f))(u0)
         fj = jax.jit(f)
         eps = 1e-6

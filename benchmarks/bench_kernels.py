@@ -7,7 +7,10 @@ For the yue2017 preset, batch-last (``sim.simulate_batch``, nothing recorded), a
 * flops per loop-step: XLA's cost analysis of one compiled ``sim.step`` at B, divided by B (issue #15's
   hand count of the arithmetic the code asks for is about 2,440, of the essential arithmetic about 1,750);
 * time per loop-step: best wall time of the compiled scan over ``--horizon`` s, divided by B × steps;
-* compile time of the scan.
+* compile time of the scan;
+* the same for the scan with the reference and the plant shared by the batch (``sim.simulate_batch(shared=
+  ("reference", "params"))``: a sweep of designs on one plant, what the broadcast batch measured here is),
+  unless ``--no-sweep``.
 
 ``--rev REV`` measures the package as it is at git revision REV beside the working tree *in the same
 process*: the old package is imported under another name, both programs are compiled, and their timed runs
@@ -36,8 +39,12 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
 
-def _programs(pkg: Any, bs: list[int], horizon: float) -> list[dict]:
-    """Per B: the compiled scan of package ``pkg`` (a jaxdsc), its input, kernels, flops, compile time."""
+SWEEP = ("reference", "params")  # what a sweep of designs on one plant shares (sim.simulate_batch(shared=...))
+
+
+def _programs(pkg: Any, bs: list[int], horizon: float, shared: tuple[str, ...] = ()) -> list[dict]:
+    """Per B: the compiled scan of package ``pkg`` (a jaxdsc), its input, kernels, flops, compile time;
+    with ``shared``, the scan with those scenario fields shared by the batch (the batch is one plant)."""
     import jax
     import jax.numpy as jnp
 
@@ -50,10 +57,12 @@ def _programs(pkg: Any, bs: list[int], horizon: float) -> list[dict]:
         sc = scenario.as_float(presets.yue2017(t_final=horizon))
         batch = scenario.broadcast(sc, b)
         t0 = time.perf_counter()
-        fn = jax.jit(lambda s, sim=sim: sim.simulate_batch(s, ()).integrals.iz1).lower(batch).compile()
+        kw = {"shared": shared} if shared else {}
+        fn = jax.jit(lambda s, sim=sim, kw=kw: sim.simulate_batch(s, (), **kw).integrals.iz1).lower(batch).compile()
         compile_s = time.perf_counter() - t0
         k = step_kernels(fn.as_text())
         bl = sim.to_batch_last(batch)
+        bl = bl.replace(**{f: jax.tree.map(lambda x: x[..., :1], getattr(bl, f)) for f in shared})
         if hasattr(sim, "prepare"):  # step(prepared, state)
             prep, s0 = sim.prepare(bl)
             one = functools.partial(sim.step, prep)
@@ -81,10 +90,12 @@ def _time(row: dict, reps: int) -> None:
     row["best"].append(best / (row["b"] * row["steps"]) * 1e9)
 
 
-def measure(pkgs: list[Any], bs: list[int], horizon: float, reps: int, rounds: int) -> list[list[dict]]:
-    """Rows per package: every program compiled first, then ``rounds`` rounds in which each program
-    (package by package, B by B) runs ``reps`` times; ns per loop-step is the median of the rounds' bests."""
-    progs = [_programs(p, bs, horizon) for p in pkgs]
+def measure(pkgs: list[Any], bs: list[int], horizon: float, reps: int, rounds: int,
+            shared: tuple[str, ...] = ()) -> list[list[dict]]:
+    """Rows per package (and, with ``shared``, one more list: the last package's scan with those fields
+    shared): every program compiled first, then ``rounds`` rounds in which each program (package by
+    package, B by B) runs ``reps`` times; ns per loop-step is the median of the rounds' bests."""
+    progs = [_programs(p, bs, horizon) for p in pkgs] + ([_programs(pkgs[-1], bs, horizon, shared)] if shared else [])
     for _ in range(rounds):
         for rows in progs:
             for r in rows:
@@ -106,7 +117,7 @@ def _import_rev(rev: str, into: str) -> Any:
     return importlib.import_module(name)
 
 
-def table(now: list[dict], before: list[dict] | None, rev: str | None) -> str:
+def table(now: list[dict], before: list[dict] | None, rev: str | None, sweep: list[dict] | None = None) -> str:
     lines = []
     if before is None:
         lines += ["| B | kernels / step | flops / loop-step | ns / loop-step | compile (s) |", "|---|---|---|---|---|"]
@@ -119,6 +130,18 @@ def table(now: list[dict], before: list[dict] | None, rev: str | None) -> str:
             lines.append(f"| {r['b']} | {o['kernels']} → {r['kernels']} | {o['flops']:.0f} → {r['flops']:.0f} | "
                          f"{o['ns_per_loop_step']:.1f} → {r['ns_per_loop_step']:.1f} | "
                          f"{o['ns_per_loop_step'] / r['ns_per_loop_step']:.2f}× | {o['compile_s']:.1f} → {r['compile_s']:.1f} |")
+    if sweep is not None:
+        base = before if before is not None else now
+        vs = rev if before is not None else "now, unshared"
+        lines += ["", f"The same one-plant batch with the reference and the plant shared (`shared={SWEEP}`, a sweep of "
+                  f"designs on one plant), in the same rounds:", "",
+                  f"| B | kernels / step | flops / loop-step | ns / loop-step | speed-up vs {vs} | vs now, unshared "
+                  "| compile (s) |",
+                  "|---|---|---|---|---|---|---|"]
+        for o, r, s in zip(base, now, sweep, strict=True):
+            lines.append(f"| {s['b']} | {s['kernels']} | {s['flops']:.0f} | {s['ns_per_loop_step']:.1f} | "
+                         f"{o['ns_per_loop_step'] / s['ns_per_loop_step']:.2f}× | "
+                         f"{r['ns_per_loop_step'] / s['ns_per_loop_step']:.2f}× | {s['compile_s']:.1f} |")
     ops = ", ".join(f"{k} {v}" for k, v in now[min(1, len(now) - 1)]["ops"].items())
     lines += ["", f"Kernels of one step at B = {now[min(1, len(now) - 1)]['b']} (now): {ops}. "
               f"Command buffer in the compiled program: {'yes' if now[0]['command_buffer'] else 'no'}."]
@@ -132,18 +155,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=3, help="timed runs per measurement (best is kept)")
     ap.add_argument("--rev", default=None, help="also measure jaxdsc at this git revision, side by side")
     ap.add_argument("--rounds", type=int, default=5, help="alternating timing rounds (median of their bests kept)")
+    ap.add_argument("--no-sweep", action="store_true", help="skip the scan with the reference and the plant shared")
     ap.add_argument("--write", action="store_true", help="write RESULTS.md section 'kernels'")
     args = ap.parse_args(argv)
     bs = [int(x) for x in args.b.split(",") if x.strip()]
     sys.path.insert(0, str(ROOT))
     import jaxdsc
 
+    shared = () if args.no_sweep else SWEEP
     with tempfile.TemporaryDirectory() as tmp:
-        if args.rev:
-            before, now = measure([_import_rev(args.rev, tmp), jaxdsc], bs, args.horizon, args.reps, args.rounds)
-        else:
-            before, (now,) = None, measure([jaxdsc], bs, args.horizon, args.reps, args.rounds)
-    body = table(now, before, args.rev)
+        pkgs = ([_import_rev(args.rev, tmp)] if args.rev else []) + [jaxdsc]
+        rows = measure(pkgs, bs, args.horizon, args.reps, args.rounds, shared)
+    sweep = rows.pop() if shared else None
+    before, now = (rows[0], rows[1]) if args.rev else (None, rows[0])
+    body = table(now, before, args.rev, sweep)
     print(body)
     if args.write:
         from _results import machine, write_section

@@ -110,7 +110,8 @@ def write_gather_ad(buf: Array, k: Array, sample: Array, j: Array, w: Array) -> 
 def write_gather(buf: Array, k: Array, sample: Array, j: Array, w: Array) -> tuple[Array, Array]:
     """Write node ``k``'s sample, then read P past values by linear interpolation.
 
-    buf (S, L, *batch); sample (S, *batch); j, w (P, S, *batch) from :func:`locate`.
+    buf (S, L, *batch); sample (S, *batch); j, w (P, S, *batch) from :func:`locate`, or with
+    batch axes of 1 when every loop reads at the same positions.
     Returns ``(buf', vals)`` with vals (P, S, *batch) = buf'[k + j] (1 - w) + buf'[k + j + 1] w.
     Values equal :func:`write` followed by interpolated reads; cotangents flow to ``buf``,
     ``sample`` and ``w``.
@@ -154,7 +155,10 @@ def _write_gather_bwd(res, cts):  # type: ignore[no-untyped-def]
     contrib = jnp.concatenate([ct_vals * (1.0 - w), ct_vals * w], axis=0)  # (2P, S, *batch), like idx
     ct_buf = ct_buf.at[_index(idx, ct_buf.shape)].add(contrib, mode="promise_in_bounds")  # 2. in-place scatter-add
     ct_sample = jax.lax.dynamic_index_in_dim(ct_buf, slot, axis=1, keepdims=False)  # 3. read last
-    return ct_buf, None, ct_sample, None, ct_vals * db
+    ct_w = ct_vals * db
+    # read positions shared by the batch (w with a batch axis of 1): their cotangent sums over it
+    spread = tuple(i for i, (a, b) in enumerate(zip(w.shape, ct_w.shape, strict=True)) if a == 1 != b)
+    return ct_buf, None, ct_sample, None, jnp.sum(ct_w, axis=spread, keepdims=True) if spread else ct_w
 
 
 write_gather.defvjp(_write_gather_fwd, _write_gather_bwd)

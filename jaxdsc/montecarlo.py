@@ -459,16 +459,26 @@ class Study:
     state: StudyState | None = None
 
 
-def _simulate_chunk(batch: Scenario, gains: Gains, record: tuple[str, ...]) -> tuple[dict[str, Array], dict]:
+def _simulate_chunk(batch: Scenario, gains: Gains, record: tuple[str, ...],
+                    shared: tuple[str, ...] = ()) -> tuple[dict[str, Array], dict]:
     n = jax.tree.leaves(batch)[0].shape[0]
     per_sample = jax.tree.map(lambda g: jnp.broadcast_to(g, (n,) + jnp.shape(g)), gains)
-    res = sim.simulate_batch(batch.replace(gains=per_sample), record)  # batch-last scan (sim.py)
+    res = sim.simulate_batch(batch.replace(gains=per_sample), record, shared=shared)  # batch-last scan (sim.py)
     return metrics_from(res, batch.config), {f: getattr(res, f) for f in record}
 
 
 # One jitted program for every study: the cache is keyed by the static parts (plant, rules,
-# config, record fields), the chunk shape and the input shardings, never by the values.
-run_chunk = jax.jit(_simulate_chunk, static_argnames=("record",))
+# config, record fields, the fields the samples share), the chunk shape and the input shardings,
+# never by the values.
+run_chunk = jax.jit(_simulate_chunk, static_argnames=("record", "shared"))
+
+
+def unperturbed(uncertainty: Uncertainty) -> tuple[str, ...]:
+    """The scenario fields of :data:`jaxdsc.sim.SHAREABLE` that no path of ``uncertainty`` enters:
+    every sample of a study has the nominal scenario's, so its chunks run with them shared
+    (``sim.simulate_batch(shared=...)``, computed once per step; the default uncertainty leaves the
+    reference alone)."""
+    return tuple(f for f in sim.SHAREABLE if not any(p == f or p.startswith(f + ".") for p in uncertainty.paths))
 
 
 def batch_sharding(n_devices: int | None = None) -> Any:
@@ -951,6 +961,7 @@ def run(
     if sharding is not None:
         gains_f = {lab: jax.device_put(g, _replicated(sharding)) for lab, g in gains_f.items()}
     base = jax.random.PRNGKey(seed)
+    shared = unperturbed(uncertainty)
 
     def compute(ci: int) -> Outputs:
         """Outputs of the compiled call that runs chunks ci .. ci + n_dev - 1 (rows past n repeat sample n - 1)."""
@@ -961,7 +972,7 @@ def run(
         _check_chunk(batch, idx)
         if sharding is not None:
             batch = jax.device_put(batch, sharding)
-        sims = {lab: run_chunk(batch, gains_f[lab], plan.simulated) for lab in labels}
+        sims = {lab: run_chunk(batch, gains_f[lab], plan.simulated, shared) for lab in labels}
         return jax.tree.map(np.asarray, Outputs({lab: m for lab, (m, _) in sims.items()},
                                                 {lab: r for lab, (_, r) in sims.items()}, vals if return_params else {}))
 
@@ -1161,7 +1172,8 @@ def compare(sc: Scenario, designs: Mapping[str, Any], uncertainty: Uncertainty, 
         parts: dict[str, list] = {}
         for c0 in range(0, n, chunk):
             batch = sample(sc.replace(gains=g), uncertainty, jnp.arange(c0, min(c0 + chunk, n)), seed)
-            for k, v in loop_metrics(sim.rollout_batch(batch, record=()), sc.config).items():
+            res = sim.rollout_batch(batch, record=(), shared=unperturbed(uncertainty))
+            for k, v in loop_metrics(res, sc.config).items():
                 parts.setdefault(k, []).append(np.asarray(v))
         m = {k: np.concatenate(v) for k, v in parts.items()}
         ok = ~m["diverged"]

@@ -47,6 +47,9 @@ RECORD_FIELDS = (  # the default record: everything the paper's DSC has
     "theta_hat_norm", "z", "alpha", "omega_hat", "valid",
 )
 ALL_RECORD_FIELDS = RECORD_FIELDS + ("pid_integral",)  # every field a Result can hold
+# scenario fields a batch may share (simulate_batch's ``shared``): every loop reads one copy, so what
+# depends on them alone is computed once per step instead of once per loop
+SHAREABLE = ("reference", "params")
 # the fields every controller has; the others come from the controller (``record_fields``)
 LOOP_FIELDS = ("t", "y", "yr", "z1", "x", "v", "phi", "valid")
 
@@ -244,8 +247,10 @@ def _signals(sc: Scenario, x: Array, F: Array) -> Array:
 
 
 def _delays(sc: Scenario, t: Array) -> Array:
-    """All delays at time t (s): discrete then distributed, (S, *batch)."""
-    return plants.delays(sc.plant, sc.params.coeffs, t, _batch(sc))
+    """All delays at time t (s): discrete then distributed, (S, *pb), pb the plant parameters'
+    batch shape: (1,) when a batch shares them (``simulate_batch(shared=("params",))``), so the
+    delay lines' read positions are computed once for every loop."""
+    return plants.delays(sc.plant, sc.params.coeffs, t, jnp.shape(sc.params.hysteresis.c))
 
 
 def _control_at(sc: Scenario, dyn: Dyn, t: Array, noise: Array | None) -> tuple[Array, Any]:
@@ -472,12 +477,14 @@ def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Arra
         "valid": ~s.diverged,
     }
     allf.update(sc.controller.observe(dyn.ctrl, aux))
+    b = _batch(sc)
     out = {}
     for f in fields:
         val = allf[f]
         if f not in ("t", "valid"):
             val = jnp.nan_to_num(val, nan=0.0, posinf=_bound(sc), neginf=-_bound(sc))
-        out[f] = val
+        # a record of shared fields alone (e.g. y_r) has a batch axis of 1: give it every loop's
+        out[f] = jnp.broadcast_to(val, val.shape[: val.ndim - len(b)] + b)
     return out
 
 
@@ -515,6 +522,7 @@ def simulate_batch(
     record: Sequence[str] | None = RECORD_FIELDS,
     limits: EffortLimits | None = None,
     adjoint: Adjoint = DIRECT,
+    shared: Sequence[str] = (),
 ) -> Result:
     """Run a stacked batch (leading axis B, see :func:`jaxdsc.stack`) as one scan; arguments as
     :func:`simulate`.
@@ -522,9 +530,20 @@ def simulate_batch(
     Numerically the same as ``jax.vmap(simulate)`` but internally *batch-last*: every per-trajectory
     quantity is a contiguous (B,) vector and component axes lead, which XLA fuses into far fewer,
     larger loops than the vmapped batch-first layout.  Result fields have the leading batch axis.
+
+    shared: names of scenario fields (of :data:`SHAREABLE`: ``"reference"``, ``"params"``) that are
+            the same for every loop of the batch (static).  Loop 0's values then serve every loop, so
+            what depends on them alone (the reference and its derivatives; with ``"params"`` the
+            delays and the delay lines' read positions) is computed once per step instead of once
+            per loop; the numbers do not change.  The caller vouches for the equality (traced values
+            cannot be compared); :func:`rollout_batch` checks it, :func:`jaxdsc.montecarlo.run` shares
+            the fields its uncertainty leaves alone.
     """
+    shared = check_shared(shared)
     a = jax.vmap(batch.controller.prepare)(batch.gains)
-    res = _run(to_batch_last(batch), a, record, limits, adjoint)
+    sc = to_batch_last(batch)
+    sc = sc.replace(**{f: jax.tree.map(lambda x: x[..., :1], getattr(sc, f)) for f in shared})
+    res = _run(sc, a, record, limits, adjoint)
     # records are (R, ..., B) -> (B, R, ...); per-trajectory fields are already (B,)
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0) if x.ndim >= 2 else x, res)
 
@@ -673,9 +692,35 @@ def _simulate_jit(sc: Scenario, record: tuple[str, ...], limits: EffortLimits) -
     return simulate(sc, record, limits)
 
 
-@functools.partial(jax.jit, static_argnames=("record", "tile"))
-def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], limits: EffortLimits, tile: int | None) -> Result:
-    return map_tiles(lambda b: simulate_batch(b, record, limits), sc, tile)
+@functools.partial(jax.jit, static_argnames=("record", "tile", "shared"))
+def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], limits: EffortLimits, tile: int | None,
+                        shared: tuple[str, ...] = ()) -> Result:
+    return map_tiles(lambda b: simulate_batch(b, record, limits, shared=shared), sc, tile)
+
+
+def check_shared(shared: Sequence[str]) -> tuple[str, ...]:
+    """``shared`` as a tuple in :data:`SHAREABLE`'s order; ValueError for a name not in it."""
+    if isinstance(shared, str):
+        raise ValueError(f"shared must be a sequence of field names, e.g. ('reference',) (got {shared!r})")
+    bad = set(shared) - set(SHAREABLE)
+    if bad:
+        raise ValueError(f"shared: unknown field(s) {sorted(bad)}; allowed: {list(SHAREABLE)}")
+    return tuple(f for f in SHAREABLE if f in shared)
+
+
+def check_shared_values(batch: Scenario, shared: Sequence[str]) -> tuple[str, ...]:
+    """:func:`check_shared`, and ValueError naming the first leaf of a ``shared`` field whose value
+    differs between the loops of a stacked batch with concrete values (leading axis B; compared
+    exactly, on the host)."""
+    shared = check_shared(shared)
+    for f in shared:
+        for path, x in jax.tree_util.tree_flatten_with_path(getattr(batch, f))[0]:
+            x = np.asarray(x)
+            differs = np.nonzero(np.any((x != x[:1]).reshape(x.shape[0], -1), axis=1))[0] if x.size else ()
+            if differs.size:
+                raise ValueError(f"shared: {f}{jax.tree_util.keystr(path)} differs between loops (loop "
+                                 f"{int(differs[0])} vs loop 0); share only fields that every loop has alike")
+    return shared
 
 
 def map_tiles(fn: Any, batch: Scenario, tile: int | None) -> Any:
@@ -809,6 +854,7 @@ def rollout_batch(
     limits: EffortLimits | None = None,
     tile: int | None = None,
     workers: int | None = None,
+    shared: Sequence[str] = (),
 ) -> Result:
     """Validate once and run a stacked batch (:func:`jaxdsc.stack`) as batch-last scans.
 
@@ -819,18 +865,23 @@ def rollout_batch(
     ``tile``: loops simulated together within a part (:func:`map_tiles`; None, the default: the
     whole part at once, which keeps the time per loop-step flat in B up to B = 16384 at least, see
     benchmarks/RESULTS.md "kernels"); a tile bounds the peak memory.  The numbers are the same for
-    any ``workers`` and ``tile``: loops are independent.
+    any ``workers`` and ``tile``: loops are independent.  ``shared``: fields every loop has alike,
+    e.g. ``("reference", "params")`` for a sweep of designs on one plant (:func:`simulate_batch`;
+    checked against the batch's values): computed once per step, the same numbers, 1.3× faster in
+    that case (benchmarks/RESULTS.md "kernels").  It is part of the compiled program, so it is
+    never inferred from the values: new values never compile anew.
     """
     if tile is not None and (isinstance(tile, bool) or not isinstance(tile, int) or tile < 1):
         raise ValueError(f"tile must be a positive int or None (got {tile!r})")
     workers = check_workers(workers)
     batch = _prepare(batch, dt, t_final, batched=True)
+    shared = check_shared_values(batch, shared)
     limits = _checked_limits(limits, batch.x0.dtype)
     nb = int(batch.x0.shape[0])
     # with threads, parts of at most THREAD_PART loops: two threads on larger parts ran slower than one
     # (their working sets share the caches; benchmarks/RESULTS.md "cores")
     parts = 1 if workers == 1 else min(nb, max(workers, -(-nb // THREAD_PART)))
-    run = functools.partial(_simulate_batch_jit, record=tuple(record), limits=limits, tile=tile)
+    run = functools.partial(_simulate_batch_jit, record=tuple(record), limits=limits, tile=tile, shared=shared)
     return map_parts(run, batch, parts, workers)
 
 

@@ -252,6 +252,15 @@ def test_sampled_params(sc, base):
         np.testing.assert_array_equal(np.asarray(vals2[p]), np.asarray(vals[p]))
 
 
+def test_studies_share_what_the_uncertainty_leaves_alone():
+    assert mc.unperturbed(mc.default_uncertainty()) == ("reference",)
+    only_ref = mc.Uncertainty.from_dict({"reference.amplitude": {"kind": "uniform", "low": 0.9, "high": 1.1}})
+    assert mc.unperturbed(only_ref) == ("params",)
+    both = mc.Uncertainty.from_dict({"reference.offset": {"kind": "normal", "mean": 0.0, "std": 0.1, "mode": "offset"},
+                                     "params.hysteresis.c": {"kind": "uniform", "low": 0.9, "high": 1.1}})
+    assert mc.unperturbed(both) == ()
+
+
 def test_literal_preset_diverges_counted_not_crashing():
     lit = jaxdsc.presets.yue2017(literal=True, dt=DT, t_final=0.4)
     st = mc.run(lit, None, UNC, n=8, chunk=8, seed=0)

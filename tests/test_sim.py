@@ -112,6 +112,31 @@ def test_batch_reuses_compiled_program():
     assert sim._simulate_batch_jit._cache_size() == n0
 
 
+def test_shared_fields_give_the_same_numbers_and_are_checked():
+    """A sweep of designs on one plant with the reference and the plant shared (computed once per
+    step: the delays and the delay lines' read positions too) equals the unshared batch, records and
+    integrals; a field that differs between loops, an unknown name or a bare string is refused
+    before tracing."""
+    base = jaxdsc.presets.yue2017(t_final=0.1)
+    batch = jaxdsc.stack([base.replace(gains=base.gains.replace(lam=base.gains.lam * f)) for f in (1.0, 1.2, 0.8)])
+    rec = ("yr", "z1", "v", "phi", "c_hat", "x")
+    plain = jaxdsc.rollout_batch(batch, record=rec, workers=1)
+    got = jaxdsc.rollout_batch(batch, record=rec, workers=1, shared=("params", "reference"))
+    flat = jax.tree_util.tree_flatten_with_path(plain)[0]
+    for (path, a), b in zip(flat, jax.tree.leaves(got), strict=True):
+        assert np.shape(a) == np.shape(b), jax.tree_util.keystr(path)
+        np.testing.assert_allclose(_np(b), _np(a), rtol=1e-6, atol=1e-7, err_msg=jax.tree_util.keystr(path))
+    assert not np.allclose(_np(plain.v)[0], _np(plain.v)[1])  # the designs do differ
+    other = base.replace(params=base.params.replace(coeffs=dict(base.params.coeffs, a_h1=jnp.asarray(1.5))))
+    mixed = jaxdsc.stack([base, base, other])
+    with pytest.raises(ValueError, match=r"shared: params.*a_h1.*differs between loops \(loop 2 vs loop 0\)"):
+        jaxdsc.rollout_batch(mixed, shared=("reference", "params"))
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \['gains'\]"):
+        jaxdsc.rollout_batch(batch, shared=("gains",))
+    with pytest.raises(ValueError, match="sequence of field names"):
+        jaxdsc.rollout_batch(batch, shared="params")
+
+
 def test_tiles_give_the_same_numbers():
     """rollout_batch in tiles (lax.map over slices of the batch, the last one padded) equals one
     scan over the whole batch, bit for bit; a bad tile is refused before tracing."""

@@ -62,7 +62,8 @@ def _programs(pkg: Any, bs: list[int], horizon: float, shared: tuple[str, ...] =
         compile_s = time.perf_counter() - t0
         k = step_kernels(fn.as_text())
         bl = sim.to_batch_last(batch)
-        bl = bl.replace(**{f: jax.tree.map(lambda x: x[..., :1], getattr(bl, f)) for f in shared})
+        if shared:
+            bl = sim.share(bl, shared)
         if hasattr(sim, "prepare"):  # step(prepared, state)
             prep, s0 = sim.prepare(bl)
             one = functools.partial(sim.step, prep)
@@ -133,8 +134,8 @@ def table(now: list[dict], before: list[dict] | None, rev: str | None, sweep: li
     if sweep is not None:
         base = before if before is not None else now
         vs = rev if before is not None else "now, unshared"
-        lines += ["", f"The same one-plant batch with the reference and the plant shared (`shared={SWEEP}`, a sweep of "
-                  f"designs on one plant), in the same rounds:", "",
+        lines += ["", f"The same batch (one plant, B copies) with the reference and the plant shared (`shared={SWEEP}`, "
+                  "what a sweep of designs on one plant shares), in the same rounds:", "",
                   f"| B | kernels / step | flops / loop-step | ns / loop-step | speed-up vs {vs} | vs now, unshared "
                   "| compile (s) |",
                   "|---|---|---|---|---|---|---|"]

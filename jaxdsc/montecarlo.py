@@ -478,7 +478,8 @@ def unperturbed(uncertainty: Uncertainty) -> tuple[str, ...]:
     every sample of a study has the nominal scenario's, so its chunks run with them shared
     (``sim.simulate_batch(shared=...)``, computed once per step; the default uncertainty leaves the
     reference alone)."""
-    return tuple(f for f in sim.SHAREABLE if not any(p == f or p.startswith(f + ".") for p in uncertainty.paths))
+    entered = {p.split(".")[0] for p in uncertainty.paths}
+    return tuple(f for f in sim.SHAREABLE if f not in entered)
 
 
 def batch_sharding(n_devices: int | None = None) -> Any:
@@ -1164,6 +1165,7 @@ def compare(sc: Scenario, designs: Mapping[str, Any], uncertainty: Uncertainty, 
     (see :func:`loop_metrics`), ``mc_diverged`` (share) and ``mc_share_v_limit`` (share with max|v| <=
     ``v_limit``).  One batch-last scan per chunk (:func:`jaxdsc.sim.rollout_batch`)."""
     out: dict[str, dict[str, float]] = {}
+    shared = unperturbed(uncertainty)
     for label, g in designs.items():
         r: dict[str, float] = {}
         nom = sim.rollout(sc.replace(gains=g), record=())
@@ -1172,7 +1174,7 @@ def compare(sc: Scenario, designs: Mapping[str, Any], uncertainty: Uncertainty, 
         parts: dict[str, list] = {}
         for c0 in range(0, n, chunk):
             batch = sample(sc.replace(gains=g), uncertainty, jnp.arange(c0, min(c0 + chunk, n)), seed)
-            res = sim.rollout_batch(batch, record=(), shared=unperturbed(uncertainty))
+            res = sim.rollout_batch(batch, record=(), shared=shared)
             for k, v in loop_metrics(res, sc.config).items():
                 parts.setdefault(k, []).append(np.asarray(v))
         m = {k: np.concatenate(v) for k, v in parts.items()}

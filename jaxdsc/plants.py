@@ -167,23 +167,26 @@ def strict_feedback(
     dist_rows = tuple(i for i in range(n) if m[i] is not None)
     f_t, h_t, m_t, d1_t, d2_t = tuple(f), tuple(h), tuple(m), tuple(d1), tuple(d2)
 
+    def stack(rows: list) -> Array:  # rows of any broadcastable shapes, e.g. one of the coefficients alone
+        return jnp.stack(jnp.broadcast_arrays(*rows))
+
     def f_all(c: Coeffs, x: Array) -> Array:
-        return jnp.stack([f_t[i](c, x[: i + 1]) for i in range(n)])
+        return stack([f_t[i](c, x[: i + 1]) for i in range(n)])
 
     def h_all(c: Coeffs, xd: Array) -> Array:
         out = [jnp.zeros_like(xd[0]) if xd.shape[0] else jnp.zeros((), xd.dtype)] * n
         for j, i in enumerate(disc_rows):
             out[i] = h_t[i](c, xd[j])
-        return jnp.stack(out)
+        return stack(out)
 
     def d1_all(c: Coeffs, t: Array) -> Array:
-        return jnp.stack([jnp.asarray(d1_t[i](c, t)) for i in disc_rows]) if disc_rows else _none_delays(c, t)
+        return stack([d1_t[i](c, t) for i in disc_rows]) if disc_rows else _none_delays(c, t)
 
     def m_all(c: Coeffs, x: Array) -> Array:
-        return jnp.stack([m_t[i](c, x[0]) for i in dist_rows]) if dist_rows else _none_m(c, x)
+        return stack([m_t[i](c, x[0]) for i in dist_rows]) if dist_rows else _none_m(c, x)
 
     def d2_all(c: Coeffs, t: Array) -> Array:
-        return jnp.stack([jnp.asarray(d2_t[i](c, t)) for i in dist_rows]) if dist_rows else _none_delays(c, t)
+        return stack([d2_t[i](c, t) for i in dist_rows]) if dist_rows else _none_delays(c, t)
 
     return Plant(
         n=n,

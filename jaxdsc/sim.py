@@ -246,11 +246,16 @@ def _signals(sc: Scenario, x: Array, F: Array) -> Array:
     return plants.buffered_signals(sc.plant, x, F)
 
 
+def _params_batch(sc: Scenario) -> tuple[int, ...]:
+    """Trailing batch shape of the plant parameters: :func:`_batch`'s, or (1,) when the batch
+    shares them (``simulate_batch(shared=("params",))``)."""
+    return tuple(jnp.shape(sc.params.hysteresis.c))
+
+
 def _delays(sc: Scenario, t: Array) -> Array:
-    """All delays at time t (s): discrete then distributed, (S, *pb), pb the plant parameters'
-    batch shape: (1,) when a batch shares them (``simulate_batch(shared=("params",))``), so the
-    delay lines' read positions are computed once for every loop."""
-    return plants.delays(sc.plant, sc.params.coeffs, t, jnp.shape(sc.params.hysteresis.c))
+    """All delays at time t (s): discrete then distributed, (S, *pb), pb = :func:`_params_batch`
+    (with shared parameters, the delay lines' read positions are computed once for every loop)."""
+    return plants.delays(sc.plant, sc.params.coeffs, t, _params_batch(sc))
 
 
 def _control_at(sc: Scenario, dyn: Dyn, t: Array, noise: Array | None) -> tuple[Array, Any]:
@@ -535,15 +540,13 @@ def simulate_batch(
             the same for every loop of the batch (static).  Loop 0's values then serve every loop, so
             what depends on them alone (the reference and its derivatives; with ``"params"`` the
             delays and the delay lines' read positions) is computed once per step instead of once
-            per loop; the numbers do not change.  The caller vouches for the equality (traced values
+            per loop; the values do not change.  The caller vouches for the equality (traced values
             cannot be compared); :func:`rollout_batch` checks it, :func:`jaxdsc.montecarlo.run` shares
-            the fields its uncertainty leaves alone.
+            the fields its uncertainty leaves alone.  Differentiated with respect to a shared
+            field, the whole batch's derivative lands on loop 0's copy (the others get zero).
     """
-    shared = check_shared(shared)
     a = jax.vmap(batch.controller.prepare)(batch.gains)
-    sc = to_batch_last(batch)
-    sc = sc.replace(**{f: jax.tree.map(lambda x: x[..., :1], getattr(sc, f)) for f in shared})
-    res = _run(sc, a, record, limits, adjoint)
+    res = _run(share(to_batch_last(batch), shared), a, record, limits, adjoint)
     # records are (R, ..., B) -> (B, R, ...); per-trajectory fields are already (B,)
     return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0) if x.ndim >= 2 else x, res)
 
@@ -698,6 +701,12 @@ def _simulate_batch_jit(sc: Scenario, record: tuple[str, ...], limits: EffortLim
     return map_tiles(lambda b: simulate_batch(b, record, limits, shared=shared), sc, tile)
 
 
+def share(sc: Scenario, shared: Sequence[str]) -> Scenario:
+    """A batch-last scenario with the fields ``shared`` (checked by :func:`check_shared`) cut to loop 0's
+    values, a trailing batch axis of 1 that broadcasts over the loops (see :func:`simulate_batch`)."""
+    return sc.replace(**{f: jax.tree.map(lambda x: x[..., :1], getattr(sc, f)) for f in check_shared(shared)})
+
+
 def check_shared(shared: Sequence[str]) -> tuple[str, ...]:
     """``shared`` as a tuple in :data:`SHAREABLE`'s order; ValueError for a name not in it."""
     if isinstance(shared, str):
@@ -716,7 +725,9 @@ def check_shared_values(batch: Scenario, shared: Sequence[str]) -> tuple[str, ..
     for f in shared:
         for path, x in jax.tree_util.tree_flatten_with_path(getattr(batch, f))[0]:
             x = np.asarray(x)
-            differs = np.nonzero(np.any((x != x[:1]).reshape(x.shape[0], -1), axis=1))[0] if x.size else ()
+            if x.size == 0:
+                continue
+            differs = np.flatnonzero(np.any((x != x[:1]).reshape(x.shape[0], -1), axis=1))
             if differs.size:
                 raise ValueError(f"shared: {f}{jax.tree_util.keystr(path)} differs between loops (loop "
                                  f"{int(differs[0])} vs loop 0); share only fields that every loop has alike")

@@ -199,8 +199,9 @@ def _cost_of_unconstrained(c, names, adjoint):
 def test_backstepping_directional_derivative_matches_central_differences_float64():
     """Forward mode through backstepping (whose α̇ is itself a derivative by AD) along one random
     direction of all its gains at once vs a central difference, float64, 0.1 s.  The cheap check of
-    the default suite (one jvp compile instead of a tape gradient's ~80 s); the per-gain reverse-mode
-    check below runs with -m slow."""
+    the default suite (one jvp compile instead of a tape gradient's ~80 s).  It does not cover the
+    tape's custom VJP through backstepping, nor each gain on its own: the per-gain reverse-mode check
+    below does, with -m slow."""
     with jax.enable_x64(True):
         f, u0 = _cost_of_unconstrained("backstepping", BACKSTEPPING_NAMES, jaxdsc.Direct())
         keys = jax.random.split(jax.random.PRNGKey(0), len(u0))

@@ -44,13 +44,16 @@ def _loop(op, length, steps):
 
 
 @pytest.mark.parametrize("theta", [0.7, 2.6])
-def test_custom_vjp_equals_plain_autodiff(theta):
+@pytest.mark.parametrize("shared", [False, True])
+def test_custom_vjp_equals_plain_autodiff(theta, shared):
+    """shared: one delay for every lane (a batch axis of 1, as with sim.simulate_batch(shared=("params",))),
+    whose cotangent the custom VJP sums over the lanes."""
     with jax.enable_x64(True):
         length, steps = 9, 40  # several wraps of the ring
         rng = np.random.default_rng(0)
         x0 = jnp.asarray(rng.normal(size=B))
         buf0 = jnp.asarray(rng.normal(size=(S, length, B)))
-        th = jnp.asarray(theta * (1.0 + 0.1 * rng.random(B)))
+        th = jnp.asarray(theta * (1.0 + 0.1 * rng.random(1 if shared else B)))
         args = (x0, buf0, th)
         ref = jax.grad(_loop(delay.write_gather_ad, length, steps), argnums=(0, 1, 2))(*args)
         got = jax.grad(_loop(delay.write_gather, length, steps), argnums=(0, 1, 2))(*args)

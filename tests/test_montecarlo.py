@@ -253,6 +253,15 @@ def test_sampled_params(sc, base):
 
 
 def test_studies_share_what_the_uncertainty_leaves_alone():
+    """The fields a study shares, and a chunk's metrics with them shared equal the unshared chunk's."""
+    x0_only = mc.Uncertainty.from_dict({"x0": {"kind": "uniform", "low": -0.01, "high": 0.01, "mode": "offset"}})
+    assert mc.unperturbed(x0_only) == ("reference", "params")
+    sc = jaxdsc.presets.yue2017(t_final=0.05)
+    batch = mc.sample(sc, x0_only, jnp.arange(3), 0)
+    plain, _ = mc.run_chunk(batch, sc.gains, ())
+    got, _ = mc.run_chunk(batch, sc.gains, (), ("reference", "params"))
+    for k in plain:
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(plain[k]), rtol=1e-6, atol=1e-9, err_msg=k)
     assert mc.unperturbed(mc.default_uncertainty()) == ("reference",)
     only_ref = mc.Uncertainty.from_dict({"reference.amplitude": {"kind": "uniform", "low": 0.9, "high": 1.1}})
     assert mc.unperturbed(only_ref) == ("params",)

@@ -137,6 +137,21 @@ def test_shared_fields_give_the_same_numbers_and_are_checked():
         jaxdsc.rollout_batch(batch, shared="params")
 
 
+def test_shared_plant_whose_rows_depend_on_the_coefficients_alone():
+    """A plant of class (1) built by plants.strict_feedback with a row that depends on a coefficient
+    alone (a batch axis of 1 when the plant is shared, B otherwise): shared and unshared agree."""
+    base = jaxdsc.presets.chain(2, t_final=0.05)
+    fs = [jaxdsc.presets._chain_f, lambda c, x: -0.2 * c["a"]]
+    plant = jaxdsc.plants.strict_feedback(fs, [jaxdsc.presets._chain_h, None], [None, None],
+                                          [jaxdsc.presets._chain_d, None], [None, None], max_delay=0.5, name="c-row")
+    sc = base.replace(plant=plant)
+    batch = jaxdsc.stack([sc.replace(x0=jnp.array([0.01 * i, 0.0])) for i in range(3)])
+    plain = jaxdsc.rollout_batch(batch, record=("y",), workers=1)
+    got = jaxdsc.rollout_batch(batch, record=("y",), workers=1, shared=("params",))
+    np.testing.assert_allclose(_np(got.y), _np(plain.y), rtol=1e-6, atol=1e-7)
+    assert not np.allclose(_np(plain.y)[0], _np(plain.y)[2])
+
+
 def test_tiles_give_the_same_numbers():
     """rollout_batch in tiles (lax.map over slices of the batch, the last one padded) equals one
     scan over the whole batch, bit for bit; a bad tile is refused before tracing."""

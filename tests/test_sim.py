@@ -115,13 +115,14 @@ def test_batch_reuses_compiled_program():
 def test_shared_fields_give_the_same_numbers_and_are_checked():
     """A sweep of designs on one plant with the reference and the plant shared (computed once per
     step: the delays and the delay lines' read positions too) equals the unshared batch, records and
-    integrals; a field that differs between loops, an unknown name or a bare string is refused
+    integrals, also in tiles; a field that differs between loops, an unknown name or a bare string is refused
     before tracing."""
     base = jaxdsc.presets.yue2017(t_final=0.1)
     batch = jaxdsc.stack([base.replace(gains=base.gains.replace(lam=base.gains.lam * f)) for f in (1.0, 1.2, 0.8)])
     rec = ("yr", "z1", "v", "phi", "c_hat", "x")
     plain = jaxdsc.rollout_batch(batch, record=rec, workers=1)
-    got = jaxdsc.rollout_batch(batch, record=rec, workers=1, shared=("params", "reference"))
+    # in tiles of 2 (the last padded) too: map_tiles slices the stacked batch before the fields are cut
+    got = jaxdsc.rollout_batch(batch, record=rec, workers=1, tile=2, shared=("params", "reference"))
     flat = jax.tree_util.tree_flatten_with_path(plain)[0]
     for (path, a), b in zip(flat, jax.tree.leaves(got), strict=True):
         assert np.shape(a) == np.shape(b), jax.tree_util.keystr(path)

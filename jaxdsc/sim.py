@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _ops, delay, hysteresis, plants
+from ._checks import np_value
 from ._pytree import pytree_dataclass, static_field
 from .adjoint import Adjoint, Direct, Loop
 from .adjoint import check as check_adjoint
@@ -724,7 +725,7 @@ def check_shared_values(batch: Scenario, shared: Sequence[str]) -> tuple[str, ..
     shared = check_shared(shared)
     for f in shared:
         for path, x in jax.tree_util.tree_flatten_with_path(getattr(batch, f))[0]:
-            x = np.asarray(x)
+            x = np_value(x)
             if x.size == 0:
                 continue
             differs = np.flatnonzero(np.any((x != x[:1]).reshape(x.shape[0], -1), axis=1))

@@ -37,6 +37,7 @@ HERE = Path(__file__).resolve().parent
 RUNS = HERE / "methods_runs.jsonl"
 PAPER_CACHE = HERE / "methods_paper.json"  # the paper gains' held-out metrics, per (n, seed)
 FIG = HERE.parent / "docs" / "figures" / "methods.png"
+SECTION = "methods"  # RESULTS.md's section; ``--tag T``: runs, section and figure of a separate comparison
 HELDOUT_SEEDS = (1000, 2000)
 HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale"}
 LADDER_D = {"d10": 10, "d17": 17, "d45": 45, "d125": 125}  # d of each rung on yue2017
@@ -50,7 +51,17 @@ def key(spec: dict) -> str:
             + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else ""))
 
 
-def done_keys(path: Path = RUNS) -> set[str]:
+def use_tag(tag: str | None) -> None:
+    """Point the runs file, the RESULTS.md section and the figure at comparison ``tag`` (None: the
+    first one): ``methods_runs_TAG.jsonl``, section ``methods-TAG``, ``docs/figures/methods-TAG.png``."""
+    global RUNS, FIG, SECTION
+    if tag:
+        RUNS, FIG, SECTION = (HERE / f"methods_runs_{tag}.jsonl", FIG.with_name(f"methods-{tag}.png"),
+                              f"methods-{tag}")
+
+
+def done_keys(path: Path | None = None) -> set[str]:
+    path = path or RUNS
     if not path.exists():
         return set()
     return {json.loads(line)["key"] for line in path.read_text().splitlines() if line.strip()}
@@ -226,7 +237,8 @@ def cmd_reeval(args: argparse.Namespace) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-def load(path: Path = RUNS) -> list[dict]:
+def load(path: Path | None = None) -> list[dict]:
+    path = path or RUNS
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
@@ -306,7 +318,8 @@ def cmd_report(args: argparse.Namespace) -> None:
         raise SystemExit(f"no runs in {RUNS}")
     ch = chosen(rows)
     lines = [
-        "## Methods: gradient vs CMA-ES at equal wall time (`bench_methods.py`)",
+        "## Methods: gradient vs CMA-ES at equal wall time (`bench_methods.py"
+        + (f" --tag {SECTION.split('-', 1)[1]}" if SECTION != "methods" else "") + "`)",
         "",
         f"{args.machine or machine()}; each run one process pinned to one core (two at a time), float32."
         + "".join(sorted({f" Held-out re-scored {r['rescored_on']}." for r in rows if r.get("rescored_on")})),
@@ -371,7 +384,7 @@ def cmd_report(args: argparse.Namespace) -> None:
         lines.append(f"| {g[0]['d']} | {budget:g} | {label(g[0])} | {fmt(target)} | {s:.2f} | {fmt(g_target)} | "
                      f"{1 / back if back > 0 else float('inf'):.3g} | {pooled(g) / pooled(c):.2f} |")
     lines += ["", f"Figure: `docs/figures/{FIG.name}` (best training cost vs wall time, median and IQR over draws)."]
-    write_section("methods", "\n".join(lines))
+    write_section(SECTION, "\n".join(lines))
     plot(ch)
     print("\n".join(lines))
 
@@ -407,6 +420,7 @@ def plot(ch: dict) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--tag", default=None, help="a separate comparison: its own runs file, RESULTS.md section, figure")
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
     r.add_argument("--rungs", default="d10,d17,d45,d125")
@@ -431,6 +445,7 @@ def main() -> None:
     rp.add_argument("--machine", default=None, help="the header's machine line, when the runs were made elsewhere")
     sub.add_parser("reeval", help="score the stored designs again with today's evaluation cost")
     args = ap.parse_args()
+    use_tag(args.tag)
     if args.cmd == "run":
         cmd_run(args)
     elif args.cmd == "job":

@@ -48,7 +48,8 @@ def key(spec: dict) -> str:
     k = "|".join(str(spec[k]) for k in ("rung", "method", "hyper", "draw", "budget", "batch", "horizon", "dt",
                                          "heldout_n", "objective"))
     return (k + (f"|w{spec['window']}" if spec.get("window") else "")
-            + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else ""))
+            + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else "")
+            + (f"|r{spec['reject']:g}" if spec.get("reject") else ""))
 
 
 def use_tag(tag: str | None) -> None:
@@ -121,6 +122,8 @@ def run_one(spec: dict) -> dict:
         kw["horizon"] = spec["window"]
     if spec.get("smooth"):
         kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
+    if spec.get("reject"):
+        kw["reject"] = spec["reject"]
     method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
@@ -164,7 +167,8 @@ def specs(args: argparse.Namespace) -> list[dict]:
             out.append({"rung": rung, "method": method, "hyper": h, "draw": draw, "budget": args.budget,
                         "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "heldout_n": args.heldout_n,
                         "objective": args.objective, **({"window": args.window} if args.window else {}),
-                        **({"smooth": smooth} if smooth else {})})
+                        **({"smooth": smooth} if smooth else {}),
+                        **({"reject": args.reject} if args.reject else {})})
     return out
 
 
@@ -265,7 +269,8 @@ def label(r: dict) -> str:
     if r["method"] not in ("adam", "lbfgs"):
         return r["method"]
     return (f"{r['method']}/{r['objective']}" + (f"/window {r['window']:g} s" if r.get("window") else "")
-            + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else ""))
+            + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else "")
+            + (f"/reject {r['reject']:g}" if r.get("reject") else ""))
 
 
 def groups(rows: list[dict]) -> dict[tuple, list[dict]]:
@@ -437,6 +442,8 @@ def main() -> None:
                    help="adam only: gradient over the first WINDOW s of the training horizon (tune.Gradient.horizon)")
     r.add_argument("--smooth", default=None, metavar="VDOT,CHAT",
                    help="adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
+    r.add_argument("--reject", type=float, default=None,
+                   help="adam only: the excursion safeguard's factor (tune.Gradient.reject)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--cores", default="0,1")
     j = sub.add_parser("job")

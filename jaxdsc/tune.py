@@ -616,7 +616,14 @@ class Gradient(_JittedStep):
     surrogate, the cost reported (and used for the best iterate) stays the exact training cost,
     from one extra forward pass per iteration.  ``workers``: the batch's per-sample gradients are
     computed in that many parts at once, from as many threads (None: every core on a CPU); the
-    numbers do not depend on it (:func:`per_sample_gradients`, then :func:`reduce_gradients`)."""
+    numbers do not depend on it (:func:`per_sample_gradients`, then :func:`reduce_gradients`).
+
+    ``reject``: a safeguard against excursions (None: off).  When the exact training cost of an
+    iterate exceeds ``reject`` × the best cost so far (or is not finite), the iterate is rejected:
+    the next one is the best iterate again, with a fresh optimiser state and every later step
+    scaled by a further 1/2.  With a surrogate the exact cost is computed first, so a rejected
+    iterate costs one forward pass and no gradient.  The method's state then holds the optimiser
+    state, the best iterate, its cost and the step scale."""
 
     opt: optax.GradientTransformation = dataclasses.field(default_factory=make_optimizer)
     adjoint: Adjoint = TAPE
@@ -626,6 +633,11 @@ class Gradient(_JittedStep):
     smooth_chat: float = 0.0
     name: str = "adam"
     workers: int | None = None
+    reject: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.reject is not None and not (isinstance(self.reject, int | float) and self.reject >= 1):
+            raise ValueError(f"Gradient.reject must be None or a number >= 1 (got {self.reject!r})")
 
     @property
     def exact(self) -> bool:
@@ -635,22 +647,54 @@ class Gradient(_JittedStep):
     def _f(self, space: GainSpace) -> Callable:
         return functools.partial(_gradient_iteration, space, self)
 
+    def init(self, u: dict[str, Array]) -> Any:
+        if self.reject is None:
+            return self.opt.init(u)
+        return {"opt": self.opt.init(u), "best_u": u, "best": jnp.asarray(jnp.inf, jnp.float32),
+                "scale": jnp.asarray(1.0, jnp.float32)}
+
     def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
-        super().warmup(space, u, opt_state, train, w)
+        _warm(self._f(space), u, opt_state if self.reject is None else opt_state["opt"], train, w)
         if not self.exact:
             jax.block_until_ready(batch_cost(space)(u, train, w))
 
     def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
-        j, aux, grad, u_next, opt_state = self._f(space)(u, opt_state, train, w)
-        row = dict(_row(aux), grad_norm=float(optax.tree.norm(grad)))
-        sims = _nb(train)
-        if not self.exact:
-            row["surrogate_cost"] = float(j)
+        guard = opt_state if self.reject is not None else None
+        row: dict[str, float] = {}
+        if not self.exact:  # the exact training cost of u: reported, and judged, instead of the surrogate's
             j, aux = batch_cost(space)(u, train, w)
             row.update(_row(aux))
+            if guard is not None and self._rejects(j, guard):
+                return self._back(u, j, guard, _nb(train), row)
+        jg, auxg, grad, u_next, inner = self._f(space)(u, opt_state if guard is None else guard["opt"], train, w)
+        row = dict(_row(auxg), grad_norm=float(optax.tree.norm(grad)), **row)
+        sims = _nb(train)
+        if self.exact:
+            j = jg
+        else:
+            row["surrogate_cost"] = float(jg)
             share = 1.0 if self.horizon is None else self.horizon / train.config.t_final
             sims = _nb(train) * (1 + share)  # a window counts as its share of the horizon
-        return Step(u, float(j), u_next, opt_state, sims, row)
+        if guard is None:
+            return Step(u, float(j), u_next, inner, sims, row)
+        if self._rejects(j, guard):
+            return self._back(u, j, guard, sims, row)
+        scale = guard["scale"]
+        better = float(j) < float(guard["best"])
+        guard = {"opt": inner, "best_u": u if better else guard["best_u"],
+                 "best": jnp.asarray(j, jnp.float32) if better else guard["best"], "scale": scale}
+        if float(scale) != 1.0:
+            u_next = jax.tree.map(lambda a, b: a + scale * (b - a), u, u_next)
+        return Step(u, float(j), u_next, guard, sims, dict(row, rejected=0.0, step_scale=float(scale)))
+
+    def _rejects(self, j: Array, guard: dict) -> bool:
+        return not float(j) <= self.reject * float(guard["best"])  # a NaN is rejected too
+
+    def _back(self, u: dict[str, Array], j: Array, guard: dict, sims: float, row: dict) -> Step:
+        """A rejected iterate: the next one is the best iterate, with a fresh optimiser state and half the step."""
+        scale = guard["scale"] * 0.5
+        guard = dict(guard, opt=self.opt.init(guard["best_u"]), scale=scale)
+        return Step(u, float(j), guard["best_u"], guard, sims, dict(row, rejected=1.0, step_scale=float(scale)))
 
     def surrogate(self, train: Scenario) -> Scenario:
         """The training batch the gradient is taken on (``horizon``, smoothing), validated."""

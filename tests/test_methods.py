@@ -130,3 +130,48 @@ def test_gradient_workers_give_the_same_iterates():
     m = tune.Gradient(workers=0)
     with pytest.raises(ValueError, match="workers"):
         tune.optimize(space, train, w, 1, m, tune.init(space, sc, m))
+
+
+def _constant_step(delta):
+    """An optax transformation whose every update is ``delta`` (a test double for a step that overshoots)."""
+    import optax
+
+    return optax.GradientTransformation(lambda p: optax.EmptyState(),
+                                        lambda g, s, p=None: (jax.tree.map(lambda x: jnp.full_like(x, delta), g), s))
+
+
+def test_gradient_reject_goes_back_to_the_best_iterate_and_halves_the_step():
+    """Gradient(reject=F): an iterate whose cost exceeds F × the best so far is rejected; the next
+    iterate is the best one again, and later steps are halved (a constant-step optimiser, so every
+    iterate is known); resume == uninterrupted across a rejection (forward mode on one gain)."""
+    sc, train, w = _problem()
+    space = tune.GainSpace(names=("lam",))
+    u0 = tune.start_point(space, sc)
+    cost = tune.batch_cost(space)
+    j0 = float(cost(u0, space.explicit(train), w)[0])
+    # the direction in which a step of 2 raises the cost: the first step is then rejected (F = 1)
+    delta = max((2.0, -2.0), key=lambda d: float(cost({"lam": u0["lam"] + d}, space.explicit(train), w)[0]))
+    assert float(cost({"lam": u0["lam"] + delta}, space.explicit(train), w)[0]) > j0
+
+    def method():
+        return tune.Gradient(opt=_constant_step(delta), adjoint=jaxdsc.Forward(), reject=1.0)
+
+    m = method()
+    full = tune.optimize(space, train, w, 4, m, tune.init(space, sc, m), patience=100)
+    h = full.history
+    assert [r["rejected"] for r in h[:3]] == [0.0, 1.0, 0.0]
+    assert [r["step_scale"] for r in h[:3]] == [1.0, 0.5, 0.5]
+    assert h[0]["cost"] == j0 and h[2]["cost"] == j0  # back at the start
+    assert "grad_norm" in h[0] and "grad_norm" in h[2]
+    half_step = float(cost({"lam": u0["lam"] + 0.5 * delta}, space.explicit(train), w)[0])
+    assert h[3]["cost"] == pytest.approx(half_step, rel=1e-5)  # then half a step from there
+    assert full.best_cost == min(r["cost"] for r in h)
+    # interrupted after the rejection, saved, restored in a "new process" (pickle), continued
+    half = tune.optimize(space, train, w, 2, m, tune.init(space, sc, m), patience=100)
+    m2 = method()
+    resumed = tune.optimize(space, train, w, 4, m2,
+                            tune.state_from_payload(pickle.loads(pickle.dumps(tune.state_to_payload(half, m))), m2),
+                            patience=100)
+    assert [r["cost"] for r in resumed.history] == [r["cost"] for r in h]
+    with pytest.raises(ValueError, match="reject"):
+        tune.Gradient(reject=0.5)

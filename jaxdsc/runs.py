@@ -50,7 +50,7 @@ RECORD = ("t", "z1", "v", "valid")
 # Settings that define the sequence of iterates: a resumed run must match them exactly.
 TRAIN_KEYS = ("preset", "batch", "horizon", "dt", "seed", "weights", "tune", "lr", "mode", "objective", "patience",
               "schedule_iters", "clip", "heldout_seed_offset", "init", "method", "method_options", "budget_s",
-              "per_rule", "controller", "smooth", "v_margin")
+              "per_rule", "controller", "smooth", "v_margin", "reject")
 
 
 class RunError(ValueError):
@@ -361,7 +361,7 @@ def make_method(settings: Mapping[str, Any]) -> Any:
             opt = tune.make_optimizer(lr=settings["lr"], iters=settings["schedule_iters"], clip=settings["clip"])
             sv, sc = settings.get("smooth", (0.0, 0.0))
             return tune.Gradient(opt=opt, adjoint=ADJOINTS[settings["mode"]], objective=settings["objective"],
-                                 smooth_vdot=sv, smooth_chat=sc)
+                                 smooth_vdot=sv, smooth_chat=sc, reject=settings.get("reject"))
         options = dict(settings["method_options"])
         if "mode" in options:
             options["adjoint"] = ADJOINTS[options.pop("mode")]

@@ -637,7 +637,7 @@ class Gradient(_JittedStep):
 
     def __post_init__(self) -> None:
         if self.reject is not None and not (isinstance(self.reject, int | float) and self.reject >= 1):
-            raise ValueError(f"Gradient.reject must be None or a number >= 1 (got {self.reject!r})")
+            raise ValueError(f"Gradient.reject (CLI --reject) must be None or a number >= 1 (got {self.reject!r})")
 
     @property
     def exact(self) -> bool:

@@ -202,6 +202,10 @@ def test_resume_without_checkpoint_and_bad_options(tmp_path: Path, capsys: pytes
     capsys.readouterr()
     assert cli.main([*TINY, "--method", "cmaes", "--smooth", "0,0.05", "--out", str(tmp_path / "s")]) == 2
     assert "adam only" in capsys.readouterr().err
+    assert cli.main([*TINY, "--method", "cmaes", "--reject", "10", "--out", str(tmp_path / "r")]) == 2
+    assert "adam only" in capsys.readouterr().err
+    assert cli.main([*TINY, "--method", "adam", "--reject", "0.5", "--out", str(tmp_path / "r")]) == 2
+    assert "--reject" in capsys.readouterr().err
 
 
 def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
@@ -212,7 +216,7 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
     for opt in ("--preset", "--iters", "--batch", "--horizon", "--dt", "--eval-horizon", "--eval-dt", "--eval-batch",
                 "--seed", "--w-track", "--w-late", "--w-effort", "--w-chatter", "--w-sat", "--w-peak", "--v-limit",
                 "--v-soft", "--tune", "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet",
-                "--schedule-iters", "--init", "--method-seed", "--v-margin"):
+                "--schedule-iters", "--init", "--method-seed", "--v-margin", "--reject"):
         assert opt in text, opt
     # the defaults a new user gets: the setting of benchmarks/RESULTS.md "defaults-m23p50"
     args = cli.build_parser().parse_args([])

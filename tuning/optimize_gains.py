@@ -33,6 +33,7 @@ from jaxdsc._cli import nonneg_float as _nonneg_float
 from jaxdsc._cli import positive_float as _positive_float
 from jaxdsc._cli import positive_int as _positive_int
 from jaxdsc.tune import DEFAULT_TUNED
+from jaxdsc.tune import default_names as default_tune  # --tune's default for --controller
 
 PROG = "optimize_gains.py"
 METHODS = ("adam", "lbfgs", "cmaes", "random")
@@ -41,12 +42,6 @@ METHODS = ("adam", "lbfgs", "cmaes", "random")
 DEFAULT_METHOD = "cmaes"
 DEFAULT_TUNE = DEFAULT_TUNED + ("K", "rules")  # the library's default gains, the observer gain and the rule base
 CONTROLLERS = ("dsc", "backstepping", "pid")
-
-
-def default_tune(controller: str) -> tuple[str, ...]:
-    """--tune's default for --controller (jaxdsc.tune.default_names)."""
-    from jaxdsc import tune
-    return tune.default_names(controller)
 
 
 CHECKPOINT, LOG, GAINS_JSON = runs.CHECKPOINT, runs.LOG, runs.GAINS_JSON
@@ -194,6 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adam: take the gradient on a smoothed surrogate of the training cost (widths of the "
                         "backlash reversals in v/s and of the c-hat projection gate; tune.Gradient.smooth_vdot, "
                         "smooth_chat); the cost reported and the best iterate stay the exact model's")
+    o.add_argument("--reject", type=_positive_float, default=None, metavar="F",
+                   help="adam: an iterate costing over F (>= 1) x the best so far is rejected: back to the best, half the step")
     o.add_argument("--patience", type=_positive_int, default=50, metavar="N",
                    help="early stop after N iterations without a 0.1%% improvement of the best batch cost")
     o.add_argument("--init", type=Path, default=None, metavar="GAINS_JSON",
@@ -285,14 +282,15 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
         **({"per_rule": True} if args.per_rule else {}),
         **({"v_margin": args.v_margin} if args.v_margin else {}),
         **({"smooth": list(args.smooth)} if args.smooth is not None else {}),
+        **({"reject": args.reject} if args.reject is not None else {}),
         **({"controller": args.controller} if args.controller != "dsc" else {}),
     }
 
 
 def _method_options(args: argparse.Namespace) -> dict[str, Any]:
     """Keyword arguments of tune.make_method for a non-Adam method."""
-    if args.smooth is not None:
-        raise SettingsError("--smooth applies to --method adam only (a gradient on the smoothed surrogate)")
+    if args.smooth is not None or args.reject is not None:
+        raise SettingsError("--smooth and --reject apply to --method adam only (options of its gradient steps)")
     seed = args.seed if args.method_seed is None else args.method_seed
     if args.method == "cmaes":
         return {"sigma0": args.sigma0, "popsize": args.popsize, "seed": seed}

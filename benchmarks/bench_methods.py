@@ -337,7 +337,9 @@ def cmd_report(args: argparse.Namespace) -> None:
         + "). Wall time counts iterations only; compile time is listed apart.",
         "Rows `adam/.../smooth VDOT,CHAT` take the gradient on the smoothed training surrogate "
         "(`tune.Gradient(smooth_vdot=VDOT, smooth_chat=CHAT)`, docs/methods.md); their costs are the exact model's, "
-        "from one extra forward pass per iteration inside the budget.",
+        "from one extra forward pass per iteration inside the budget."
+        + (" Rows `adam/.../reject F` run with the excursion safeguard `tune.Gradient(reject=F)` (docs/methods.md)."
+           if any(r.get("reject") for r in rows) else ""),
         "",
         "### Hyper-parameter grid (median best training cost over draws at the end of the budget)",
         "",

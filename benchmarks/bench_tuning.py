@@ -105,6 +105,7 @@ def compare_runs(run_dirs: list[str], n: int, seeds: list[int], chunk: int, sect
             how = (f"{method}, d = {dim}, seed {st['seed']}" + (f", --method-seed {mseed}" if mseed != st["seed"] else "")
                    + (f", lr {st['lr']}" if method == "adam" else "")
                    + (f", smooth {st['smooth']}" if st.get("smooth") else "")
+                   + (f", --reject {st['reject']:g}" if st.get("reject") else "")
                    + (", from --init" if st.get("init") else "")
                    + "".join(f", {flag} {v}" for flag, v in (("--batch", st.get("batch")), ("--horizon", st.get("horizon")),
                                                               ("--iters", st.get("iters")),

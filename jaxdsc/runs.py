@@ -634,7 +634,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
         "optimisation": {
             "iterations": state.it, "stopped_by": stopped, "best_iter": best_iter,
             "best_train_cost": state.best_cost, "initial_train_cost": costs[0],
-            "final_grad_norm": state.history[-1].get("grad_norm"),
+            "final_grad_norm": next((r["grad_norm"] for r in reversed(state.history) if "grad_norm" in r), None),
             "method": method_of(settings), "method_options": settings.get("method_options", {}),
             "d": space.size(u0), "budget_s": budget_s,
             "wall_s_iterations": round(state.wall_s, 3), "compile_s": round(state.compile_s, 3),

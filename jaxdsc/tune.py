@@ -620,8 +620,9 @@ class Gradient(_JittedStep):
 
     ``reject``: a safeguard against excursions (None: off).  When the exact training cost of an
     iterate exceeds ``reject`` × the best cost so far (or is not finite), the iterate is rejected:
-    the next one is the best iterate again, with a fresh optimiser state and every later step
-    scaled by a further 1/2.  With a surrogate the exact cost is computed first, so a rejected
+    the next one is the best iterate again, with a fresh optimiser state (Adam's moments and the
+    learning-rate schedule start over, so the steps warm up again) and every later step scaled by
+    a further 1/2.  With a surrogate the exact cost is computed first, so a rejected
     iterate costs one forward pass and no gradient.  The method's state then holds the optimiser
     state, the best iterate, its cost and the step scale."""
 
@@ -636,7 +637,7 @@ class Gradient(_JittedStep):
     reject: float | None = None
 
     def __post_init__(self) -> None:
-        if self.reject is not None and not (isinstance(self.reject, int | float) and self.reject >= 1):
+        if self.reject is not None and (isinstance(self.reject, bool) or not float(self.reject) >= 1):
             raise ValueError(f"Gradient.reject (CLI --reject) must be None or a number >= 1 (got {self.reject!r})")
 
     @property
@@ -650,8 +651,8 @@ class Gradient(_JittedStep):
     def init(self, u: dict[str, Array]) -> Any:
         if self.reject is None:
             return self.opt.init(u)
-        return {"opt": self.opt.init(u), "best_u": u, "best": jnp.asarray(jnp.inf, jnp.float32),
-                "scale": jnp.asarray(1.0, jnp.float32)}
+        f = jnp.result_type(float)  # the dtype of the costs (float64 under jax_enable_x64)
+        return {"opt": self.opt.init(u), "best_u": u, "best": jnp.asarray(jnp.inf, f), "scale": jnp.asarray(1.0, f)}
 
     def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
         _warm(self._f(space), u, opt_state if self.reject is None else opt_state["opt"], train, w)
@@ -677,18 +678,18 @@ class Gradient(_JittedStep):
             sims = _nb(train) * (1 + share)  # a window counts as its share of the horizon
         if guard is None:
             return Step(u, float(j), u_next, inner, sims, row)
-        if self._rejects(j, guard):
+        if self.exact and self._rejects(j, guard):  # (a surrogate's u was judged before its gradient)
             return self._back(u, j, guard, sims, row)
         scale = guard["scale"]
         better = float(j) < float(guard["best"])
         guard = {"opt": inner, "best_u": u if better else guard["best_u"],
-                 "best": jnp.asarray(j, jnp.float32) if better else guard["best"], "scale": scale}
+                 "best": jnp.asarray(j, guard["best"].dtype) if better else guard["best"], "scale": scale}
         if float(scale) != 1.0:
             u_next = jax.tree.map(lambda a, b: a + scale * (b - a), u, u_next)
         return Step(u, float(j), u_next, guard, sims, dict(row, rejected=0.0, step_scale=float(scale)))
 
     def _rejects(self, j: Array, guard: dict) -> bool:
-        return not float(j) <= self.reject * float(guard["best"])  # a NaN is rejected too
+        return not math.isfinite(float(j)) or float(j) > self.reject * float(guard["best"])
 
     def _back(self, u: dict[str, Array], j: Array, guard: dict, sims: float, row: dict) -> Step:
         """A rejected iterate: the next one is the best iterate, with a fresh optimiser state and half the step."""

@@ -132,18 +132,22 @@ def test_gradient_workers_give_the_same_iterates():
         tune.optimize(space, train, w, 1, m, tune.init(space, sc, m))
 
 
-def _constant_step(delta):
-    """An optax transformation whose every update is ``delta`` (a test double for a step that overshoots)."""
+def _counting_step(delta):
+    """A test double for a step that overshoots: an optax transformation whose n-th update (n = 1, 2, …
+    since its state was made) is n × ``delta``, so every iterate is known, including after a fresh state."""
     import optax
 
-    return optax.GradientTransformation(lambda p: optax.EmptyState(),
-                                        lambda g, s, p=None: (jax.tree.map(lambda x: jnp.full_like(x, delta), g), s))
+    def update(g, n, p=None):
+        return jax.tree.map(lambda x: jnp.full_like(x, delta) * (n + 1).astype(x.dtype), g), n + 1
+
+    return optax.GradientTransformation(lambda p: jnp.zeros((), jnp.int32), update)
 
 
 def test_gradient_reject_goes_back_to_the_best_iterate_and_halves_the_step():
     """Gradient(reject=F): an iterate whose cost exceeds F × the best so far is rejected; the next
-    iterate is the best one again, and later steps are halved (a constant-step optimiser, so every
-    iterate is known); resume == uninterrupted across a rejection (forward mode on one gain)."""
+    iterate is the best one again with a fresh optimiser state, and later steps are halved (a
+    counting-step optimiser, so every iterate is known); resume == uninterrupted across a rejection
+    (forward mode on one gain)."""
     sc, train, w = _problem()
     space = tune.GainSpace(names=("lam",))
     u0 = tune.start_point(space, sc)
@@ -154,17 +158,17 @@ def test_gradient_reject_goes_back_to_the_best_iterate_and_halves_the_step():
     assert float(cost({"lam": u0["lam"] + delta}, space.explicit(train), w)[0]) > j0
 
     def method():
-        return tune.Gradient(opt=_constant_step(delta), adjoint=jaxdsc.Forward(), reject=1.0)
+        return tune.Gradient(opt=_counting_step(delta), adjoint=jaxdsc.Forward(), reject=1.0)
 
     m = method()
     full = tune.optimize(space, train, w, 4, m, tune.init(space, sc, m), patience=100)
     h = full.history
     assert [r["rejected"] for r in h[:3]] == [0.0, 1.0, 0.0]
     assert [r["step_scale"] for r in h[:3]] == [1.0, 0.5, 0.5]
-    assert h[0]["cost"] == j0 and h[2]["cost"] == j0  # back at the start
+    assert h[0]["cost"] == pytest.approx(j0, rel=1e-6) and h[2]["cost"] == h[0]["cost"]  # back at the start
     assert "grad_norm" in h[0] and "grad_norm" in h[2]
     half_step = float(cost({"lam": u0["lam"] + 0.5 * delta}, space.explicit(train), w)[0])
-    assert h[3]["cost"] == pytest.approx(half_step, rel=1e-5)  # then half a step from there
+    assert h[3]["cost"] == pytest.approx(half_step, rel=1e-5)  # then half of a fresh state's first step
     assert full.best_cost == min(r["cost"] for r in h)
     # interrupted after the rejection, saved, restored in a "new process" (pickle), continued
     half = tune.optimize(space, train, w, 2, m, tune.init(space, sc, m), patience=100)
@@ -173,5 +177,13 @@ def test_gradient_reject_goes_back_to_the_best_iterate_and_halves_the_step():
                             tune.state_from_payload(pickle.loads(pickle.dumps(tune.state_to_payload(half, m))), m2),
                             patience=100)
     assert [r["cost"] for r in resumed.history] == [r["cost"] for r in h]
+    # with a surrogate (a truncated window) the exact cost is judged first: a rejected iterate costs one
+    # forward pass of the batch and no gradient
+    m = tune.Gradient(opt=_counting_step(delta), adjoint=jaxdsc.Forward(), reject=1.0, horizon=0.05)
+    hs = tune.optimize(space, train, w, 3, m, tune.init(space, sc, m), patience=100).history
+    assert [r["cost"] for r in hs] == pytest.approx([r["cost"] for r in h[:3]], rel=1e-6)
+    assert "grad_norm" not in hs[1] and "grad_norm" in hs[2]
+    # 2 plants: the rejected iterate 2 simulations, the next 2 + 2 × 0.5 (the window is half the horizon)
+    assert [hs[1]["sims"] - hs[0]["sims"], hs[2]["sims"] - hs[1]["sims"]] == [2, 3]
     with pytest.raises(ValueError, match="reject"):
         tune.Gradient(reject=0.5)

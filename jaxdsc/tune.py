@@ -692,7 +692,7 @@ class Gradient(_JittedStep):
         return not math.isfinite(float(j)) or float(j) > self.reject * float(guard["best"])
 
     def _back(self, u: dict[str, Array], j: Array, guard: dict, sims: float, row: dict) -> Step:
-        """A rejected iterate: the next one is the best iterate, with a fresh optimiser state and half the step."""
+        """A rejected iterate: the next one is the best iterate, with a fresh optimiser state and half the step scale."""
         scale = guard["scale"] * 0.5
         guard = dict(guard, opt=self.opt.init(guard["best_u"]), scale=scale)
         return Step(u, float(j), guard["best_u"], guard, sims, dict(row, rejected=1.0, step_scale=float(scale)))

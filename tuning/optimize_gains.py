@@ -190,7 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "backlash reversals in v/s and of the c-hat projection gate; tune.Gradient.smooth_vdot, "
                         "smooth_chat); the cost reported and the best iterate stay the exact model's")
     o.add_argument("--reject", type=_positive_float, default=None, metavar="F",
-                   help="adam: an iterate costing over F (>= 1) x the best so far is rejected: back to the best, half the step")
+                   help="adam: an iterate costing over F (>= 1) x the best so far is rejected: back to the best, fresh Adam "
+                        "state, half the step")
     o.add_argument("--patience", type=_positive_int, default=50, metavar="N",
                    help="early stop after N iterations without a 0.1%% improvement of the best batch cost")
     o.add_argument("--init", type=Path, default=None, metavar="GAINS_JSON",

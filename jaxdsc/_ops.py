@@ -19,20 +19,27 @@ Array = jax.Array
 _UNROLL_MAX = 32
 
 
+def unstack(x: Array) -> list[Array]:
+    """The rows ``x[0], x[1], ...`` of axis 0 as one split: in reverse mode their cotangents are
+    put together by one concatenate, where separate static slices transpose to a pad and an add
+    each (a kernel apiece on XLA:CPU)."""
+    return [p.reshape(x.shape[1:]) for p in jnp.split(x, x.shape[0])]
+
+
 def sum0(x: Array) -> Array:
     """Sum over axis 0."""
     if x.shape[0] == 0:
         return jnp.zeros(x.shape[1:], x.dtype)
     if x.shape[0] > _UNROLL_MAX:
         return jnp.sum(x, axis=0)
-    return functools.reduce(jnp.add, [x[i] for i in range(x.shape[0])])
+    return functools.reduce(jnp.add, unstack(x))
 
 
 def max0(x: Array) -> Array:
     """Maximum over axis 0."""
     if x.shape[0] > _UNROLL_MAX:
         return jnp.max(x, axis=0)
-    return functools.reduce(jnp.maximum, [x[i] for i in range(x.shape[0])])
+    return functools.reduce(jnp.maximum, unstack(x))
 
 
 def softmax0(x: Array, shift: Array | None = None) -> Array:
@@ -45,11 +52,12 @@ def softmax0(x: Array, shift: Array | None = None) -> Array:
 
 
 def rows(x: Array, idx: tuple[int, ...]) -> Array:
-    """``x[list(idx)]`` for a static index tuple, as static slices (its transpose is a pad and
-    an add, not a scatter): (len(idx), *x.shape[1:])."""
+    """``x[list(idx)]`` for a static index tuple, from one split (:func:`unstack`; its transpose
+    is a concatenate, not a scatter): (len(idx), *x.shape[1:])."""
     if not idx:
         return jnp.zeros((0,) + x.shape[1:], x.dtype)
-    return jnp.stack([x[i] for i in idx])
+    r = unstack(x)
+    return jnp.stack([r[i] for i in idx])
 
 
 def flatten_lead(x: Array, nb: int) -> Array:

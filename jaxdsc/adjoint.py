@@ -8,9 +8,12 @@ one argument, ``adjoint=``:
   default of a simulation.
 * :class:`Tape` — reverse mode with a tape of the node samples and the small carry every
   ``chunk`` steps, and the ring buffer's custom VJP (one recomputation; memory ≈ steps × S +
-  chunk × per-step residuals, independent of the buffer length).  The default of a gradient.
+  chunk × per-step residuals, independent of the buffer length).  The default of a long or large gradient.
 * :class:`Nested` — reverse mode through a ``levels``-deep nest of checkpointed scans (memory ≈
-  levels · steps^(1/levels) buffer-sized carries, ``levels`` recomputations).
+  levels · steps^(1/levels) buffer-sized carries, ``levels`` recomputations).  ``Nested(levels=1)``
+  is one pass that stores every step's small residuals (memory ∝ steps, nothing recomputed but
+  the RK stages inside each backward step): the fastest when it fits, and the tuner's default
+  for small batches (:func:`jaxdsc.tune.gradient_adjoint`).
 * :class:`Forward` — forward mode: the scan has no custom VJP (it has no JVP rule), and the
   tuner's gradient is one batch-last pass carrying one tangent per tuned scalar
   (:func:`jaxdsc.sim.simulate_batch_jvp`: memory flat in the horizon, time ∝ tuned scalars).
@@ -140,10 +143,11 @@ class Tape(Adjoint):
     The forward pass therefore keeps a *tape* of those samples (steps × S per trajectory, written
     in place by the scan) and the small carry every ``chunk`` steps.  The backward pass walks the
     segments in reverse: it rebuilds a segment's starting buffer from the tape
-    (:func:`jaxdsc.delay.buffer_at`), recomputes the segment with its residuals (the ring
-    buffer's custom VJP, no per-step rematerialisation) and pulls the cotangents of the carry,
-    of the buffer and of ``p`` back through it.  Cost: one forward pass, one recomputation, one
-    backward pass; memory: tape + chunk × per-step residuals.
+    (:func:`jaxdsc.delay.buffer_at`), recomputes the segment keeping each step's small inputs
+    (the ring buffer's custom VJP; the RK stages checkpointed per step and recomputed in the
+    backward step) and pulls the cotangents of the carry, of the buffer and of ``p`` back
+    through it.  Cost: one forward pass, one recomputation, one backward pass; memory: tape +
+    chunk × per-step residuals.
     """
 
     chunk: int = TAPE_CHUNK
@@ -162,7 +166,7 @@ class Tape(Adjoint):
 
         def parts(p_: Any, grad: bool) -> tuple[Any, Any, Callable]:
             prep, s0 = loop.start(p_)
-            return prep, s0, functools.partial(loop.step, prep, buffer_vjp=grad, remat=False)
+            return prep, s0, functools.partial(loop.step, prep, buffer_vjp=grad, remat=None)
 
         @jax.custom_vjp
         def run(p_: Any) -> Any:

@@ -351,7 +351,7 @@ def sample_plants(sc: Any, n: int, seed: int, what: str) -> Any:
     return batch
 
 
-ADJOINTS = {"reverse": adjoint.Tape(), "forward": adjoint.Forward()}  # the settings' (and CLI's) "mode"
+ADJOINTS = {"reverse": None, "forward": adjoint.Forward()}  # the settings' (and CLI's) "mode" (None: tune.gradient_adjoint)
 
 
 def make_method(settings: Mapping[str, Any]) -> Any:

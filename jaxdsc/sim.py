@@ -25,7 +25,7 @@ import itertools
 import math
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -121,15 +121,30 @@ class Layout:
         """The state's rows, (n_dyn, *batch)."""
         return jnp.concatenate([_ops.flatten_lead(x, nb) for x in jax.tree.leaves(dyn)])
 
-    def unpack(self, z: Array) -> Dyn:
-        """The state from the first ``n_dyn`` rows of ``z`` (static slices)."""
-        batch = z.shape[1:]
-        leaves, o = [], 0
-        for shape in self.shapes:
-            size = math.prod(shape)
-            leaves.append(z[o : o + size].reshape(shape + batch))
-            o += size
+    def unpack(self, y: Array) -> Dyn:
+        """The state from its ``n_dyn`` rows ``y`` (one split: see :func:`jaxdsc._ops.unstack`)."""
+        sizes = [math.prod(shape) for shape in self.shapes]
+        parts = jnp.split(y, list(itertools.accumulate(sizes))[:-1])
+        leaves = [p.reshape(shape + y.shape[1:]) for p, shape in zip(parts, self.shapes, strict=True)]
         return jax.tree.unflatten(self.treedef, leaves)
+
+    def split(self, z: Array) -> Rows:
+        """The parts of a packed carry ``z`` (N, *batch), from one split."""
+        n = self.n_dyn
+        parts = jnp.split(z, list(range(n, self.rows)))
+        one = [p.reshape(z.shape[1:]) for p in parts[1:]]
+        return Rows(parts[0], one[0], one[1], Integrals(*one[2:-1]), one[-1])
+
+
+class Rows(NamedTuple):
+    """:meth:`Layout.split` of a packed carry: the state's rows (n_dyn, *batch), u, v_prev, the
+    integrals and t_diverged (each (*batch))."""
+
+    dyn: Array
+    u: Array
+    v_prev: Array
+    acc: Integrals
+    t_diverged: Array
 
 
 @pytree_dataclass
@@ -146,25 +161,28 @@ class SimState:
     layout: Layout = static_field()
 
     @property
+    def rows(self) -> Rows:
+        return self.layout.split(self.z)
+
+    @property
     def dyn(self) -> Dyn:
-        return self.layout.unpack(self.z)
+        return self.layout.unpack(self.rows.dyn)
 
     @property
     def u(self) -> Array:
-        return self.z[self.layout.n_dyn]
+        return self.rows.u
 
     @property
     def v_prev(self) -> Array:
-        return self.z[self.layout.n_dyn + 1]
+        return self.rows.v_prev
 
     @property
     def acc(self) -> Integrals:
-        o = self.layout.n_dyn + 2
-        return Integrals(*(self.z[o + i] for i in range(len(INTEGRAL_FIELDS))))
+        return self.rows.acc
 
     @property
     def t_diverged(self) -> Array:
-        return self.z[-1]
+        return self.rows.t_diverged
 
 
 @pytree_dataclass
@@ -322,7 +340,7 @@ def prepare(sc: Scenario, limits: EffortLimits | None = None, a: Any = None) -> 
     dtype = sc.x0.dtype
     lim = EffortLimits() if limits is None else limits
     limits = EffortLimits(jnp.asarray(lim.v_limit, dtype), jnp.asarray(lim.v_soft, dtype))
-    return Prepared(sc=sc, a=a, safe=s0.z[: s0.layout.n_dyn], limits=limits), s0
+    return Prepared(sc=sc, a=a, safe=s0.rows.dyn, limits=limits), s0
 
 
 def _derivative(
@@ -377,10 +395,10 @@ def _read_stages(
     return buf, [(lc[0], lc[1], past[i]) for i, lc in enumerate(locs)]
 
 
-def _node(prep: Prepared, s: SimState) -> tuple[Array, Array]:
+def _node(prep: Prepared, s: SimState, rows: Rows | None = None) -> tuple[Array, Array]:
     """The packed state a step starts from (``prep.safe`` once diverged) and the node sample
-    (S, *batch) it writes into the ring buffer."""
-    y0 = jnp.where(s.diverged, prep.safe, s.z[: s.layout.n_dyn])
+    (S, *batch) it writes into the ring buffer (``rows``: ``s.rows``, if already split)."""
+    y0 = jnp.where(s.diverged, prep.safe, (rows or s.rows).dyn)
     dyn0 = s.layout.unpack(y0)
     return y0, _signals(prep.sc, dyn0.x, dyn0.F)
 
@@ -395,7 +413,8 @@ def step(prep: Prepared, s: SimState, buffer_vjp: bool = False, remat: bool | No
     h = sc.config.dt
     k = s.k
     t = k.astype(s.z.dtype) * h
-    y0, node_sig = _node(prep, s)
+    rows = s.rows  # the carry's one split (its transpose is one concatenate)
+    y0, node_sig = _node(prep, s, rows)
     buf, locs = _read_stages(sc, s.buf, k, t, node_sig, buffer_vjp)
     advance = _advance
     if buffer_vjp if remat is None else remat:
@@ -403,15 +422,15 @@ def step(prep: Prepared, s: SimState, buffer_vjp: bool = False, remat: bool | No
         # inputs as residuals and recomputes the RK stages in the backward pass
         advance = jax.checkpoint(advance)  # type: ignore[assignment]
     noise = measurement_noise(sc, k)
-    return advance(prep, t, y0, node_sig, locs, noise, s.replace(buf=None)).replace(buf=buf)
+    return advance(prep, t, y0, node_sig, locs, noise, rows, s.replace(buf=None)).replace(buf=buf)
 
 
 def _advance(
     prep: Prepared, t: Array, y0: Array, node_sig: Array, locs: list[tuple[Array, Array, Array]],
-    noise: Array | None, s: SimState,
+    noise: Array | None, rows: Rows, s: SimState,
 ) -> SimState:
     """The RK4 stages, ĉ projection, cost integrals and divergence check of :func:`step`, given
-    the packed start state ``y0`` and the delayed reads (``s.buf`` is not used)."""
+    the packed start state ``y0``, the delayed reads and ``s.rows`` (``s.buf`` is not used)."""
     sc = prep.sc
     cfg = sc.config
     lay = s.layout
@@ -425,7 +444,7 @@ def _advance(
 
     def f(y: Array, c: float, first: Any) -> tuple[Array, Any]:  # the packed derivative at stage t_k + c h
         # the backlash segment starts from (u_k, v_k) of the step's first stage (S-2)
-        u_ref, v_ref = (s.u, s.v_prev) if first is None else (first[2], first[0])
+        u_ref, v_ref = (rows.u, rows.v_prev) if first is None else (first[2], first[0])
         d, out = deriv(t + c * h, stage_loc[c], node_sig, lay.unpack(y), u_ref, v_ref)
         return lay.pack(d, nb), out
 
@@ -437,8 +456,8 @@ def _advance(
     # cost integrals at node k (left-point rule)
     z1 = dyn0.x[0] - sc.reference.value(t)  # true tracking error (the controller sees y + noise)
     late = t >= cfg.transient_time
-    dv = v_k - s.v_prev
-    acc = s.acc
+    dv = v_k - rows.v_prev
+    acc = rows.acc
     av = jnp.abs(v_k)
     excess = jnp.maximum(av - prep.limits.v_limit, 0.0)
     acc_new = Integrals(
@@ -458,7 +477,7 @@ def _advance(
     now = bad & ~s.diverged
     # computed once per loop: without the barrier XLA copies the whole test into the freeze of every row
     frozen = s.diverged | bad
-    t_div = jnp.where(now, t + h, s.t_diverged)
+    t_div = jnp.where(now, t + h, rows.t_diverged)
     z_new = jnp.concatenate([new, jnp.stack([u_k, v_k, *jax.tree.leaves(acc_new), t_div])])
     # a diverged loop keeps its last values (every row but t_diverged, the last)
     keep = jnp.arange(lay.rows).reshape((-1,) + (1,) * nb) < lay.rows - 1
@@ -651,7 +670,8 @@ def simulate_batch_jvp(
 
         def post(prep_: tuple, y0_: Array, node_: Array, past_: Array, z_: Array) -> tuple:
             lc = [(lc_[0], lc_[1], past_[i]) for i, lc_ in enumerate(locs)]
-            new = _advance(prepared(*prep_), t, y0_, node_, lc, noise, st.replace(z=z_))
+            st_ = st.replace(z=z_)
+            new = _advance(prepared(*prep_), t, y0_, node_, lc, noise, st_.rows, st_)
             return new.z, (new.k, new.diverged)
 
         z, dz, flags = along(post, (prep, y0, node, past[0], z), (dprep, dy0, dnode, past[1:], dz), has_aux=True)

@@ -28,15 +28,29 @@ import optax
 
 from . import controllers, fuzzy, sim
 from ._pytree import pytree_dataclass
-from .adjoint import Adjoint, Direct, Forward, Tape
+from .adjoint import Adjoint, Direct, Forward, Nested, Tape
 from .adjoint import check as check_adjoint
 from .controller import Gains
 from .scenario import Scenario, SimConfig, as_float, broadcast
 from .scenario import validate_config as scenario_validate_config
 
 Array = jax.Array
-TAPE = Tape()  # the default adjoint of a gradient
+TAPE = Tape()  # the default adjoint of a long or large gradient
+ONE_PASS = Nested(levels=1)  # ... and of one that fits: every step's residuals stored, nothing recomputed
 DIRECT = Direct()
+ONE_PASS_LOOP_STEPS = 2_000_000  # loops × steps up to which the default gradient is ONE_PASS (~0.9 GB in float32)
+
+
+def gradient_adjoint(adjoint: Adjoint | None, batch: Scenario) -> Adjoint:
+    """``adjoint``, or for None the default of a gradient over ``batch`` (one scenario or a
+    stacked batch): ``Nested(levels=1)`` — one forward pass storing every step's residuals (about
+    0.45 KB per loop and step in float32 on yue2017) and one backward pass, the fastest — when
+    loops × steps <= :data:`ONE_PASS_LOOP_STEPS`, else ``Tape()`` (memory independent of the
+    horizon, one recomputation; docs/numerics.md)."""
+    if adjoint is not None:
+        return check_adjoint(adjoint)
+    loops = math.prod(np.shape(batch.x0)[:-1])
+    return ONE_PASS if loops * batch.config.steps <= ONE_PASS_LOOP_STEPS else TAPE
 
 
 @pytree_dataclass
@@ -106,19 +120,19 @@ def tracking_cost(
     sc: Scenario,
     gains: Gains | None = None,
     weights: CostWeights | None = None,
-    adjoint: Adjoint = TAPE,
+    adjoint: Adjoint | None = None,
     exact: bool = False,
 ) -> tuple[Array, dict[str, Array]]:
     """Cost J of one closed loop (pure; use under jit/grad/vmap).  Returns (J, aux) with the
     terms, ``diverged`` and ``rms_z1``.  A diverged loop costs ``diverged_cost`` (finite,
     constant: its gradient is zero) — see :func:`batch_value_and_grad` for the masking.
-    ``adjoint``: how the scan is differentiated (:mod:`jaxdsc.adjoint`; default ``Tape()``);
+    ``adjoint``: how the scan is differentiated (:mod:`jaxdsc.adjoint`; None: :func:`gradient_adjoint`);
     ``exact`` (static): the exact peak instead of the smooth one (:class:`CostWeights`)."""
     w = weights if weights is not None else CostWeights()
     w = as_float(w)
     if gains is not None:
         sc = sc.replace(gains=gains)
-    res = sim.simulate(sc, record=(), limits=w.limits, adjoint=adjoint)
+    res = sim.simulate(sc, record=(), limits=w.limits, adjoint=gradient_adjoint(adjoint, sc))
     return loop_cost(res, w, sc.config, exact)
 
 
@@ -126,7 +140,7 @@ def batch_tracking_cost(
     batch: Scenario,
     gains: Gains | None = None,
     weights: CostWeights | None = None,
-    adjoint: Adjoint = TAPE,
+    adjoint: Adjoint | None = None,
     exact: bool = False,
 ) -> tuple[Array, dict[str, Array]]:
     """:func:`tracking_cost` of every closed loop of a stacked batch (leading axis B) in one
@@ -137,7 +151,7 @@ def batch_tracking_cost(
     w = as_float(weights if weights is not None else CostWeights())
     if gains is not None:
         batch = batch.replace(gains=gains)
-    res = sim.simulate_batch(batch, record=(), limits=w.limits, adjoint=adjoint)
+    res = sim.simulate_batch(batch, record=(), limits=w.limits, adjoint=gradient_adjoint(adjoint, batch))
     return loop_cost(res, w, batch.config, exact)
 
 
@@ -378,7 +392,7 @@ OBJECTIVES = ("mean", "log", "unit")
 @functools.lru_cache(maxsize=32)
 def batch_value_and_grad(
     space: GainSpace,
-    adjoint: Adjoint = TAPE,
+    adjoint: Adjoint | None = None,
     objective: str = "mean",
     micro_batch: int | None = None,
 ) -> Callable[[dict[str, Array], Scenario, CostWeights], tuple[Array, dict[str, Array], dict[str, Array]]]:
@@ -386,9 +400,10 @@ def batch_value_and_grad(
 
     Each sample's value and gradient is computed on its own (vmap of value_and_grad), and a
     diverged or non-finite sample contributes its constant cost and a zero gradient.
-    adjoint: how the gradient is taken (:mod:`jaxdsc.adjoint`): ``Tape(chunk)`` (the default) or
-    ``Nested(levels)``, reverse mode through the ring buffer's custom VJP (see those for time and
-    memory), ``Direct()`` (plain reverse mode, memory ∝ steps × buffer), or ``Forward()`` (one
+    adjoint: how the gradient is taken (:mod:`jaxdsc.adjoint`): None (the default: one pass
+    storing every step, or a tape for long or large batches, :func:`gradient_adjoint`),
+    ``Tape(chunk)`` or ``Nested(levels)``, reverse mode through the ring buffer's custom VJP (see
+    those for time and memory), ``Direct()`` (plain reverse mode, memory ∝ steps × buffer), or ``Forward()`` (one
     batch-last pass carrying one tangent per tuned scalar: memory flat in the horizon, time ~
     proportional to the number of tuned scalars; for a few gains).
     objective: 'mean' — the gradient of mean J; 'log' — the gradient of mean log J (each
@@ -399,7 +414,8 @@ def batch_value_and_grad(
     micro_batch: evaluate the batch in sequential slices of this many samples (gradient
     accumulation): peak memory is that of one slice, the result is the same.  None: all at once.
     """
-    check_adjoint(adjoint)
+    if adjoint is not None:
+        check_adjoint(adjoint)
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES} (got {objective!r})")
     if micro_batch is not None and micro_batch < 1:
@@ -412,11 +428,12 @@ def batch_value_and_grad(
     return jax.jit(f)
 
 
-def per_sample_gradients(space: GainSpace, adjoint: Adjoint, u: dict[str, Array], batch: Scenario,
+def per_sample_gradients(space: GainSpace, adjoint: Adjoint | None, u: dict[str, Array], batch: Scenario,
                          w: CostWeights) -> tuple[Array, dict[str, Array], dict[str, Array]]:
     """(J (B,), aux (B,), dJ_b/du (B, ...)) of every loop of a stacked batch, each on its own
     (traceable; ``adjoint`` as in :func:`batch_value_and_grad`)."""
     nb = batch.x0.shape[0]
+    adjoint = gradient_adjoint(adjoint, batch)
     if not isinstance(adjoint, Forward):
         # batch-last scan; each sample gets its own copy of u, so d(sum J)/d(u_b) = dJ_b/du
         ub = broadcast(u, nb)
@@ -627,7 +644,7 @@ class Gradient(_JittedStep):
     state, the best iterate, its cost and the step scale."""
 
     opt: optax.GradientTransformation = dataclasses.field(default_factory=make_optimizer)
-    adjoint: Adjoint = TAPE
+    adjoint: Adjoint | None = None
     objective: str = "mean"
     horizon: float | None = None
     smooth_vdot: float = 0.0
@@ -780,7 +797,7 @@ class LBFGS(_JittedStep):
     linesearch_steps: int = 12
     max_step: float = 1.0
     objective: str = "log"
-    adjoint: Adjoint = TAPE
+    adjoint: Adjoint | None = None
     name: str = "lbfgs"
 
     def __post_init__(self) -> None:

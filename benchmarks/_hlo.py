@@ -53,3 +53,33 @@ def step_kernels(hlo: str) -> dict[str, object]:
     kernels = {op: c for op, c in ops.items() if op not in BOOKKEEPING}
     return {"kernels": sum(kernels.values()), "ops": dict(sorted(kernels.items(), key=lambda x: -x[1])),
             "while_loops": len(bodies), "command_buffer": "command_buffer" in hlo or "command-buffer" in hlo}
+
+
+def kernels_run(hlo: str) -> int:
+    """Kernels one run of the whole compiled program executes: each computation's kernels times how
+    often it runs (a while body: its ``known_trip_count`` times the runs of the computation holding the
+    loop; the entry and everything else: once).  Divided by the steps simulated, this counts a
+    gradient's forward, recomputation and backward loops together."""
+    comps = computations(hlo)
+    runs = {}  # body -> (holder, trips)
+    for name, lines in comps.items():
+        for line in lines:
+            m = re.search(r"\bwhile\(.*body=%?([^\s,)]+)", line)
+            if m:
+                t = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+                if t is None:
+                    raise ValueError(f"while loop {m.group(1)} has no known trip count")
+                runs[m.group(1)] = (name, int(t.group(1)))
+
+    def times(name: str) -> int:
+        if name not in runs:
+            return 1
+        holder, trips = runs[name]
+        return trips * times(holder)
+
+    entry = next(m.group(1) for m in [re.search(r"^ENTRY %?([^\s(]+)", hlo, re.M)] if m)
+    total = 0
+    for name in [entry, *runs]:
+        k = sum(1 for line in comps[name] if _op(line) not in BOOKKEEPING)
+        total += k * times(name)
+    return total

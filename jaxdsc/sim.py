@@ -398,7 +398,7 @@ def _read_stages(
 def _node(prep: Prepared, s: SimState, rows: Rows | None = None) -> tuple[Array, Array]:
     """The packed state a step starts from (``prep.safe`` once diverged) and the node sample
     (S, *batch) it writes into the ring buffer (``rows``: ``s.rows``, if already split)."""
-    y0 = jnp.where(s.diverged, prep.safe, (rows or s.rows).dyn)
+    y0 = jnp.where(s.diverged, prep.safe, (s.rows if rows is None else rows).dyn)
     dyn0 = s.layout.unpack(y0)
     return y0, _signals(prep.sc, dyn0.x, dyn0.F)
 

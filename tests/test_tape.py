@@ -2,9 +2,12 @@
 
 1. ``delay.buffer_at`` rebuilds the ring buffer at any step from the initial buffer and the tape,
    exactly as the step's writes left it — across several wraps of the ring.
-2. The gradient of a cost through the tape scheme over several segments (and, with ``-m slow``,
-   with a tail segment, and through nested checkpointing) equals plain autodiff through the scan
-   in float64 for a batch of different plants (values equal to rounding).
+2. The gradient of a cost through the tape scheme over several segments, and through one pass
+   storing every step (the default of a small gradient), and with ``-m slow`` with a tail segment
+   and through nested checkpointing, equals plain autodiff through the scan in float64 for a
+   batch of different plants (values equal to rounding).
+3. The default adjoint of a gradient (``tune.gradient_adjoint``) is that one pass while loops ×
+   steps stays under ``tune.ONE_PASS_LOOP_STEPS``, else the tape.
 """
 
 import jax
@@ -13,7 +16,7 @@ import numpy as np
 import pytest
 
 import jaxdsc
-from jaxdsc import adjoint, delay, montecarlo, scenario, sim
+from jaxdsc import adjoint, delay, montecarlo, scenario, sim, tune
 
 
 def test_buffer_at_matches_the_writes_across_wraps():
@@ -49,6 +52,7 @@ def plain_grad(batch64):
 
 @pytest.mark.parametrize("adj", [
     adjoint.Tape(chunk=35),  # 2 segments
+    adjoint.Nested(levels=1),  # one pass storing every step: the default of a small gradient
     # each further float64 gradient compile costs about a minute: a tail segment (2 segments of 30 + 10
     # steps) and nested checkpointing (the earlier default) run with -m slow
     pytest.param(adjoint.Tape(chunk=30), marks=pytest.mark.slow),
@@ -68,6 +72,16 @@ def test_gradient_equals_plain_autodiff(batch64, plain_grad, adj):
                                        err_msg=f"{adj} {jax.tree_util.keystr(path)}")
             nonzero += int(np.any(np.asarray(r) != 0))
         assert nonzero >= 5
+
+
+def test_gradient_default_is_one_pass_when_it_fits(batch64, monkeypatch):
+    assert tune.gradient_adjoint(None, batch64) == adjoint.Nested(levels=1)  # 2 loops x 70 steps
+    assert tune.gradient_adjoint(None, jax.tree.map(lambda x: x[0], batch64)) == adjoint.Nested(levels=1)
+    monkeypatch.setattr(tune, "ONE_PASS_LOOP_STEPS", 139)
+    assert tune.gradient_adjoint(None, batch64) == adjoint.Tape()  # memory independent of the horizon
+    assert tune.gradient_adjoint(adjoint.Tape(chunk=7), batch64) == adjoint.Tape(chunk=7)  # as given
+    with pytest.raises(ValueError, match="adjoint must be"):
+        tune.gradient_adjoint("tape", batch64)
 
 
 def test_segment_length_prefers_divisors():

@@ -49,7 +49,7 @@ def _programs(pkg: Any, rung: str, bs: list[int], horizon: float, dt: float) -> 
         for what, f in (("grad", tune.batch_value_and_grad(space, objective="log")),
                         ("fwd", tune.batch_cost(space, exact=True))):
             t0 = time.perf_counter()
-            c = f.lower(u, train, w).compile()
+            c = jax.jit(f).lower(u, train, w).compile()
             row[f"{what}_compile_s"] = time.perf_counter() - t0
             row[f"{what}_kernels"] = kernels_run(c.as_text()) / sc.config.steps
             row[f"{what}_temp_mb"] = c.memory_analysis().temp_size_in_bytes / 1e6

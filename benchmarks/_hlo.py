@@ -59,7 +59,9 @@ def kernels_run(hlo: str) -> int:
     """Kernels one run of the whole compiled program executes: each computation's kernels times how
     often it runs (a while body: its ``known_trip_count`` times the runs of the computation holding the
     loop; the entry and everything else: once).  Divided by the steps simulated, this counts a
-    gradient's forward, recomputation and backward loops together."""
+    gradient's forward, recomputation and backward loops together.  Not counted: while conditions and
+    the branches of a conditional (a loop inside a called computation counts once per run of its
+    holder); today's closed-loop programs have none."""
     comps = computations(hlo)
     runs = {}  # body -> (holder, trips)
     for name, lines in comps.items():

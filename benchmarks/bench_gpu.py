@@ -90,7 +90,7 @@ def gradient(b: int, t_final: float, probe_s: float, budget: float) -> dict:
     """Tape reverse-mode gradient of the batch cost at b loops over the 10 default gains."""
     space = tune.GainSpace(names=tune.DEFAULT_TUNED)
     w = scenario.as_float(tune.CostWeights())
-    vg = tune.batch_value_and_grad(space)
+    vg = tune.batch_value_and_grad(space, tune.TAPE)  # the tape at every size (not the one-pass default)
 
     def run(t: float) -> tuple[float, float]:
         sc = scenario.as_float(presets.yue2017(t_final=t))

@@ -593,8 +593,9 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
             "iterations": state.it,
             "iterations_this_session": state.it - session_it0,
             "simulations": state.it * batch_n,  # forward mode: value and tangents in one pass
-            "kind": ("each a forward pass plus a reverse (adjoint) pass; the reverse pass also recomputes the "
-                     "trajectory segment by segment from a tape, so one is several times a forward-only simulation"
+            "kind": ("each a forward pass plus a reverse (adjoint) pass, which recomputes the RK stages of every "
+                     "step (and for long or large batches the trajectory segment by segment from a tape), so one is "
+                     "several times a forward-only simulation"
                      if settings["mode"] == "reverse" else
                      f"per plant and iteration: one forward-mode simulation carrying the value and "
                      f"{sum(int(np.size(v)) for v in u0.values())} tangents"),

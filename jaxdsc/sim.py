@@ -395,10 +395,10 @@ def _read_stages(
     return buf, [(lc[0], lc[1], past[i]) for i, lc in enumerate(locs)]
 
 
-def _node(prep: Prepared, s: SimState, rows: Rows | None = None) -> tuple[Array, Array]:
+def _node(prep: Prepared, s: SimState, rows: Rows) -> tuple[Array, Array]:
     """The packed state a step starts from (``prep.safe`` once diverged) and the node sample
-    (S, *batch) it writes into the ring buffer (``rows``: ``s.rows``, if already split)."""
-    y0 = jnp.where(s.diverged, prep.safe, (s.rows if rows is None else rows).dyn)
+    (S, *batch) it writes into the ring buffer (``rows``: ``s.rows``)."""
+    y0 = jnp.where(s.diverged, prep.safe, rows.dyn)
     dyn0 = s.layout.unpack(y0)
     return y0, _signals(prep.sc, dyn0.x, dyn0.F)
 
@@ -573,7 +573,7 @@ def simulate_batch(
 
 def _loop(steps: int) -> Loop:
     """The closed loop as :mod:`jaxdsc.adjoint` drivers see it; p = (scenario, limits, a)."""
-    return Loop(start=lambda p: prepare(*p), step=step, node=lambda prep, s: _node(prep, s)[1], steps=steps)
+    return Loop(start=lambda p: prepare(*p), step=step, node=lambda prep, s: _node(prep, s, s.rows)[1], steps=steps)
 
 
 def _run(sc: Scenario, a: Any, record: Sequence[str] | None, limits: EffortLimits | None, adjoint: Adjoint) -> Result:
@@ -659,7 +659,8 @@ def simulate_batch_jvp(
         st = s0.replace(k=k, z=z, diverged=diverged, buf=None)
 
         def pre(prep_: tuple, z_: Array) -> tuple[Array, Array]:
-            return _node(prepared(*prep_), st.replace(z=z_))
+            st_ = st.replace(z=z_)
+            return _node(prepared(*prep_), st_, st_.rows)
 
         (y0, node), (dy0, dnode) = along(pre, (prep, z), (dprep, dz))
         locs, j, w = _stage_positions(sc, k, t, length)

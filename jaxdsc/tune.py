@@ -3,8 +3,9 @@
 * :func:`tracking_cost` — differentiable cost of one closed loop from the scan's integrals.
 * :class:`GainSpace` — an unconstrained parametrisation of the selected gains (log-space,
   squashed into user bounds) and the map back to :class:`~jaxdsc.controller.Gains`.
-* :func:`batch_value_and_grad` — per-sample value and gradient (reverse mode through a tape
-  of node samples, or forward mode), diverged samples masked so one bad sample never NaNs a batch.
+* :func:`batch_value_and_grad` — per-sample value and gradient (reverse mode in one pass or
+  through a tape of node samples, :func:`gradient_adjoint`; or forward mode), diverged samples
+  masked so one bad sample never NaNs a batch.
 * :func:`optimize` — Adam + clipping + cosine schedule + early stopping, resumable.
 * :func:`random_search` — derivative-free baseline with the same simulation budget.
 """
@@ -43,10 +44,12 @@ ONE_PASS_LOOP_STEPS = 2_000_000  # loops × steps up to which the default gradie
 
 def gradient_adjoint(adjoint: Adjoint | None, batch: Scenario) -> Adjoint:
     """``adjoint``, or for None the default of a gradient over ``batch`` (one scenario or a
-    stacked batch): ``Nested(levels=1)`` — one forward pass storing every step's residuals (about
-    0.45 KB per loop and step in float32 on yue2017) and one backward pass, the fastest — when
-    loops × steps <= :data:`ONE_PASS_LOOP_STEPS`, else ``Tape()`` (memory independent of the
-    horizon, one recomputation; docs/numerics.md)."""
+    stacked batch, loops on its leading axes): ``Nested(levels=1)`` — one forward pass storing every
+    step's residuals (about 0.43 KB per loop and step in float32 on yue2017) and one backward pass,
+    the fastest — when loops × steps <= :data:`ONE_PASS_LOOP_STEPS`, else ``Tape()`` (memory
+    independent of the buffer length, one recomputation; docs/numerics.md).  The count is of the
+    loops this call sees: under ``jax.vmap(tracking_cost)`` that is one per call, so pass a large
+    vmapped batch an explicit adjoint (or use :func:`batch_tracking_cost`)."""
     if adjoint is not None:
         return check_adjoint(adjoint)
     loops = math.prod(np.shape(batch.x0)[:-1])
@@ -730,24 +733,25 @@ class Gradient(_JittedStep):
 
 
 @functools.lru_cache(maxsize=16)
-def _gradient_programs(space: GainSpace, method: Gradient) -> tuple[Callable, Callable]:
+def _gradient_programs(space: GainSpace, method: Gradient, adjoint: Adjoint) -> tuple[Callable, Callable]:
     """The two compiled halves of a :class:`Gradient` iteration: the per-sample values and
-    gradients of (a part of) the batch, and the reduction with the optax update."""
+    gradients of (a part of) the batch with ``adjoint``, and the reduction with the optax update."""
 
     def update(u: dict, opt_state: Any, j: Array, aux: dict, grad: dict) -> tuple:
         jm, gm, aux = reduce_gradients(j, aux, grad, method.objective)
         updates, opt_state = method.opt.update(gm, opt_state, u)
         return jm, aux, gm, optax.apply_updates(u, updates), opt_state
 
-    return jax.jit(functools.partial(per_sample_gradients, space, method.adjoint)), jax.jit(update)
+    return jax.jit(functools.partial(per_sample_gradients, space, adjoint)), jax.jit(update)
 
 
 def _gradient_iteration(space: GainSpace, method: Gradient, u: dict, opt_state: Any, train: Scenario,
                         w: CostWeights) -> tuple:
     """(J, aux, grad, u_next, opt_state) of one iteration; the per-sample part in ``method.workers``
     parts at once (equal parts, the last padded; the padding is dropped before the reduction)."""
-    per, update = _gradient_programs(space, method)
     batch = method.surrogate(train)
+    # the adjoint is chosen for the whole batch: its parts run at the same time, so their memory adds up
+    per, update = _gradient_programs(space, method, gradient_adjoint(method.adjoint, batch))
     parts = min(sim.check_workers(method.workers), _nb(batch))
     j, aux, grad = sim.map_parts(lambda b: per(u, b, w), batch, parts, parts)
     return update(u, opt_state, j, aux, grad)

@@ -64,9 +64,10 @@ def test_bench_scripts_run_tiny_on_cpu(tmp_path):
     assert bench_kernels.main(["--b", "4", "--horizon", "0.02", "--reps", "1", "--rounds", "1", "--rev", "HEAD"]) == 0
     import bench_grad_step
 
-    before, now = bench_grad_step.measure([jaxdsc, jaxdsc], "d10", [2], 0.02, 1e-3, 1, 1)
-    assert before[0]["grad_kernels"] == now[0]["grad_kernels"] > before[0]["fwd_kernels"] > 10
-    assert now[0]["grad_s"] > 0 and now[0]["grad_temp_mb"] > 0
+    (now,) = bench_grad_step.measure([jaxdsc], "d10", [2], 0.02, 1e-3, 1, 1)
+    assert now[0]["grad_kernels"] > now[0]["fwd_kernels"] > 10 and now[0]["grad_s"] > 0 and now[0]["grad_temp_mb"] > 0
+    assert bench_grad_step.main(["--rev", "HEAD", "--b", "2", "--rung", "d10", "--horizon", "0.02", "--dt", "1e-3",
+                                 "--reps", "1", "--rounds", "1"]) == 0
     assert bench_gpu.main(["--n", "4,8", "--t-final", "0.05", "--chunk", "4", "--grad-b", "2", "--grad-t", "0.02",
                            "--probe", "0.02", "--kernels-b", "4", "--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "bench_gpu.json").read_text())

@@ -121,8 +121,8 @@ def test_forward_equals_reverse_on_the_rule_base_float64():
 
 
 def test_grad_of_rule_centres_widths_theta0_matches_central_differences_float64():
-    """d J / d u for the per-input rule base, θ̂(0) and per-rule γ, through the tape reverse mode
-    (batch_value_and_grad), against central differences.  Short horizon, so the cost has few
+    """d J / d u for the per-input rule base, θ̂(0) and per-rule γ, through the default reverse mode
+    (batch_value_and_grad: one pass at this size), against central differences.  Short horizon, so the cost has few
     kinks; the step is small (1e-6) for the same reason."""
     with jax.enable_x64(True):
         batch, w = _fd_problem()

@@ -1,4 +1,4 @@
-"""Reverse mode with a tape of node samples (``adjoint.Tape``, the default gradient path).
+"""Reverse mode with a tape of node samples (``adjoint.Tape``, the default of a long or large gradient).
 
 1. ``delay.buffer_at`` rebuilds the ring buffer at any step from the initial buffer and the tape,
    exactly as the step's writes left it — across several wraps of the ring.
@@ -77,8 +77,10 @@ def test_gradient_equals_plain_autodiff(batch64, plain_grad, adj):
 def test_gradient_default_is_one_pass_when_it_fits(batch64, monkeypatch):
     assert tune.gradient_adjoint(None, batch64) == adjoint.Nested(levels=1)  # 2 loops x 70 steps
     assert tune.gradient_adjoint(None, jax.tree.map(lambda x: x[0], batch64)) == adjoint.Nested(levels=1)
+    monkeypatch.setattr(tune, "ONE_PASS_LOOP_STEPS", 140)
+    assert tune.gradient_adjoint(None, batch64) == adjoint.Nested(levels=1)  # the bound itself still fits
     monkeypatch.setattr(tune, "ONE_PASS_LOOP_STEPS", 139)
-    assert tune.gradient_adjoint(None, batch64) == adjoint.Tape()  # memory independent of the horizon
+    assert tune.gradient_adjoint(None, batch64) == adjoint.Tape()  # memory independent of the buffer length
     assert tune.gradient_adjoint(adjoint.Tape(chunk=7), batch64) == adjoint.Tape(chunk=7)  # as given
     with pytest.raises(ValueError, match="adjoint must be"):
         tune.gradient_adjoint("tape", batch64)

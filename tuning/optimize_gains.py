@@ -181,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "--resume: the checkpoint's).  Fix it to extend a run later with a larger --iters and "
                         "still follow the iterates of one uninterrupted run")
     o.add_argument("--mode", choices=("reverse", "forward"), default="reverse",
-                   help="gradient mode: reverse (adjoint through a tape of the delayed signals) or forward "
+                   help="gradient mode: reverse (adjoint: one pass, or a tape for long or large batches) or forward "
                         "(one pass carrying a tangent per gain scalar; for a few gains)")
     o.add_argument("--objective", choices=("log", "mean", "unit"), default="log",
                    help="gradient of mean log J (robust when one plant's J dwarfs the others') or of mean J")

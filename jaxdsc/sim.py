@@ -486,11 +486,12 @@ def _advance(
 
 def _observe(sc: Scenario, s: SimState, fields: Sequence[str]) -> dict[str, Array]:
     """Node outputs at the carry's node k (the record of one grid point)."""
-    dtype = s.dyn.x.dtype
+    rows = s.rows  # one split of the carry
+    dyn = s.layout.unpack(rows.dyn)
+    dtype = dyn.x.dtype
     t = s.k.astype(dtype) * sc.config.dt
-    dyn = s.dyn
     v, aux = _control_at(sc, dyn, t, measurement_noise(sc, s.k))
-    u = hysteresis.segment(s.u, s.v_prev, v, sc.params.hysteresis, sc.config.stroke_width)
+    u = hysteresis.segment(rows.u, rows.v_prev, v, sc.params.hysteresis, sc.config.stroke_width)
     allf = {
         "t": jnp.broadcast_to(t, s.diverged.shape),
         "y": dyn.x[0],
@@ -680,9 +681,8 @@ def simulate_batch_jvp(
 
     carry = ((s0.k, s0.diverged), z, dz, aug)
     ((_, diverged), z, dz, _), _ = jax.lax.scan(body, carry, None, length=cfg.steps)
-    end = s0.replace(z=z)
-    acc = s0.layout.n_dyn + 2
-    d_acc = Integrals(*(dz[:, acc + i] for i in range(len(INTEGRAL_FIELDS))))
+    end = s0.layout.split(z)
+    d_acc = jax.vmap(s0.layout.split)(dz).acc  # the integrals' tangents, one row set per direction
     return Result(diverged=diverged, t_diverged=end.t_diverged, integrals=end.acc), d_acc
 
 

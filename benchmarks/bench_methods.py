@@ -39,9 +39,9 @@ PAPER_CACHE = HERE / "methods_paper.json"  # the paper gains' held-out metrics, 
 FIG = HERE.parent / "docs" / "figures" / "methods.png"
 SECTION = "methods"  # RESULTS.md's section; ``--tag T``: runs, section and figure of a separate comparison
 HELDOUT_SEEDS = (1000, 2000)
-HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale"}
+HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale", "cmaes+adam": "lr"}
 LADDER_D = {"d10": 10, "d17": 17, "d45": 45, "d125": 125}  # d of each rung on yue2017
-DEFAULT_HYPER = {"adam": 0.1, "lbfgs": 1.0, "cmaes": 0.5, "random": 0.5}
+DEFAULT_HYPER = {"adam": 0.1, "lbfgs": 1.0, "cmaes": 0.5, "random": 0.5, "cmaes+adam": 1.0}
 
 
 def key(spec: dict) -> str:
@@ -49,7 +49,8 @@ def key(spec: dict) -> str:
                                          "heldout_n", "objective"))
     return (k + (f"|w{spec['window']}" if spec.get("window") else "")
             + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else "")
-            + (f"|r{spec['reject']:g}" if spec.get("reject") else ""))
+            + (f"|r{spec['reject']:g}" if spec.get("reject") else "")
+            + (f"|x{spec['switch']}" if spec.get("switch") else ""))
 
 
 def use_tag(tag: str | None) -> None:
@@ -116,7 +117,7 @@ def run_one(spec: dict) -> dict:
     kw = {HYPER[spec["method"]]: spec["hyper"]}
     if spec["method"] in ("cmaes", "random"):
         kw["seed"] = spec["draw"]
-    if spec["method"] in ("adam", "lbfgs"):
+    if spec["method"] in ("adam", "lbfgs", "cmaes+adam"):
         kw["objective"] = spec["objective"]
     if spec.get("window"):
         kw["horizon"] = spec["window"]
@@ -124,7 +125,10 @@ def run_one(spec: dict) -> dict:
         kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
     if spec.get("reject"):
         kw["reject"] = spec["reject"]
-    method = tune.make_method(spec["method"], **kw)
+    if spec["method"] == "cmaes+adam":  # CMA-ES (sigma0 0.5, seeded with the draw), then Adam
+        method = tune.Switch(tune.CMAES(seed=spec["draw"]), tune.make_method("adam", **kw), spec["switch"])
+    else:
+        method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
     row = {"key": key(spec), **spec, "d": space.size(st.u), "iters": st.it, "compile_s": st.compile_s,
@@ -168,7 +172,8 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "heldout_n": args.heldout_n,
                         "objective": args.objective, **({"window": args.window} if args.window else {}),
                         **({"smooth": smooth} if smooth else {}),
-                        **({"reject": args.reject} if args.reject else {})})
+                        **({"reject": args.reject} if args.reject else {}),
+                        **({"switch": args.switch} if method == "cmaes+adam" else {})})
     return out
 
 
@@ -266,9 +271,9 @@ def time_to(curve: list, target: float) -> float:
 
 def label(r: dict) -> str:
     """The method as a row label: gradient methods with their objective (tune.OBJECTIVES)."""
-    if r["method"] not in ("adam", "lbfgs"):
+    if r["method"] not in ("adam", "lbfgs", "cmaes+adam"):
         return r["method"]
-    return (f"{r['method']}/{r['objective']}" + (f"/window {r['window']:g} s" if r.get("window") else "")
+    return (f"{r['method']}/{r['objective']}" + (f"/after {r['switch']}" if r.get("switch") else "") + (f"/window {r['window']:g} s" if r.get("window") else "")
             + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else "")
             + (f"/reject {r['reject']:g}" if r.get("reject") else ""))
 
@@ -446,6 +451,8 @@ def main() -> None:
                    help="adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
     r.add_argument("--reject", type=float, default=None,
                    help="adam only: the excursion safeguard's factor (tune.Gradient.reject)")
+    r.add_argument("--switch", type=int, default=20,
+                   help="cmaes+adam: CMA-ES generations before Adam starts from its best design (tune.Switch)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--cores", default="0,1")
     j = sub.add_parser("job")

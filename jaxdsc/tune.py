@@ -946,6 +946,63 @@ class OnePlusOneES:
         return dict(data)
 
 
+@dataclasses.dataclass(frozen=True)
+class Switch:
+    """Two methods in sequence: ``first`` for ``after`` iterations, then ``then`` from the best
+    design ``first`` evaluated (e.g. CMA-ES to get away from a diverging start, then the gradient
+    to descend).  Both are compiled before the first timed iteration.  The state says the phase:
+    {"phase": 0, "k": iterations done, "best_u", "best", "inner": first's state} or
+    {"phase": 1, "inner": then's state}."""
+
+    first: Any = dataclasses.field(default_factory=lambda: CMAES())
+    then: Any = dataclasses.field(default_factory=lambda: Gradient())
+    after: int = 20
+
+    def __post_init__(self) -> None:
+        if isinstance(self.after, bool) or not isinstance(self.after, int) or self.after < 1:
+            raise ValueError(f"Switch.after (CLI --switch-after) must be an integer >= 1 (got {self.after!r})")
+
+    @property
+    def name(self) -> str:
+        return f"{self.first.name}+{self.then.name}"
+
+    def init(self, u: dict[str, Array]) -> Any:
+        return {"phase": 0, "k": 0, "best_u": u, "best": math.inf, "inner": self.first.init(u)}
+
+    def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
+        if opt_state["phase"] == 0:
+            self.first.warmup(space, u, opt_state["inner"], train, w)
+            self.then.warmup(space, u, self.then.init(u), train, w)
+        else:
+            self.then.warmup(space, u, opt_state["inner"], train, w)
+
+    def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
+        if opt_state["phase"] == 1:
+            r = self.then.step(space, u, opt_state["inner"], train, w)
+            return r._replace(opt_state={"phase": 1, "inner": r.opt_state}, row=dict(r.row, phase=1.0))
+        if opt_state["k"] == self.after:  # switch: the second method's first step, from the first's best
+            b = opt_state["best_u"]
+            r = self.then.step(space, b, self.then.init(b), train, w)
+            return r._replace(opt_state={"phase": 1, "inner": r.opt_state}, row=dict(r.row, phase=1.0))
+        r = self.first.step(space, u, opt_state["inner"], train, w)
+        better = r.cost < opt_state["best"]
+        st = {"phase": 0, "k": opt_state["k"] + 1, "best_u": r.u_eval if better else opt_state["best_u"],
+              "best": r.cost if better else opt_state["best"], "inner": r.opt_state}
+        return r._replace(opt_state=st, row=dict(r.row, phase=0.0))
+
+    def payload(self, opt_state: Any) -> Any:
+        if opt_state["phase"] == 1:
+            return {"phase": 1, "inner": self.then.payload(opt_state["inner"])}
+        return dict(opt_state, best_u={k: np.asarray(v) for k, v in opt_state["best_u"].items()},
+                    inner=self.first.payload(opt_state["inner"]))
+
+    def restore(self, data: Any, u: dict[str, Array]) -> Any:
+        if data["phase"] == 1:
+            return {"phase": 1, "inner": self.then.restore(data["inner"], u)}
+        return dict(data, best_u={k: jnp.asarray(v) for k, v in data["best_u"].items()},
+                    inner=self.first.restore(data["inner"], u))
+
+
 METHODS = ("adam", "lbfgs", "cmaes", "random")
 
 

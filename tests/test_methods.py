@@ -187,3 +187,40 @@ def test_gradient_reject_goes_back_to_the_best_iterate_and_halves_the_step():
     assert [hs[1]["sims"] - hs[0]["sims"], hs[2]["sims"] - hs[1]["sims"]] == [2, 3]
     with pytest.raises(ValueError, match="reject"):
         tune.Gradient(reject=0.5)
+
+
+def test_switch_runs_the_first_method_then_the_second_from_its_best():
+    """tune.Switch(first, then, after): ``after`` iterations of CMA-ES, then Adam from the best
+    design CMA-ES evaluated, each phase the same iterates as the method run alone; resume ==
+    uninterrupted in either phase (forward mode on one gain)."""
+    sc, train, w = _problem()
+    space = tune.GainSpace(names=("lam",))
+
+    def parts():
+        return tune.CMAES(sigma0=0.5, popsize=4, seed=1), tune.make_method("adam", lr=0.3, iters=6,
+                                                                            adjoint=jaxdsc.Forward())
+
+    def method():
+        return tune.Switch(*parts(), after=3)
+
+    m = method()
+    assert m.name == "cmaes+adam"
+    h = tune.optimize(space, train, w, 6, m, tune.init(space, sc, m), patience=100).history
+    assert [r["phase"] for r in h] == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0]
+    first, then = parts()
+    alone = tune.optimize(space, train, w, 3, first, tune.init(space, sc, first), patience=100)
+    assert [r["cost"] for r in h[:3]] == [r["cost"] for r in alone.history]
+    assert h[3]["cost"] == pytest.approx(alone.best_cost, rel=1e-6)  # Adam's first step evaluates CMA-ES's best
+    st = tune.init(space, sc, then)
+    st = st._replace(u=alone.best_u, opt_state=then.init(alone.best_u))
+    rest = tune.optimize(space, train, w, 3, then, st, patience=100).history
+    assert [r["cost"] for r in h[3:]] == pytest.approx([r["cost"] for r in rest], rel=1e-6)
+    assert all("grad_norm" in r for r in h[3:]) and "sigma" in h[1]
+    for stop in (2, 4):  # saved in either phase, restored in a "new process" (pickle), continued
+        half = tune.optimize(space, train, w, stop, m, tune.init(space, sc, m), patience=100)
+        m2 = method()
+        blob = pickle.dumps(tune.state_to_payload(half, m))
+        resumed = tune.optimize(space, train, w, 6, m2, tune.state_from_payload(pickle.loads(blob), m2), patience=100)
+        assert [r["cost"] for r in resumed.history] == [r["cost"] for r in h]
+    with pytest.raises(ValueError, match="after"):
+        tune.Switch(after=0)

@@ -1,9 +1,10 @@
 """Gradient vs derivative-free tuning at equal wall time, along the design-space ladder (issue #13).
 
 Every run tunes one rung of ``tune.LADDER`` (d = 10, 17, 45, 125 tuned scalars on yue2017) with
-one method (``tune.make_method``: adam, lbfgs, cmaes, random) and one hyper-parameter (Adam's lr,
-CMA-ES's sigma0, the (1+1)-ES scale), on one training draw (``--batch`` perturbed plants of seed
-``draw``, ``--horizon`` s at ``--dt``; CMA-ES and the ES are also seeded with the draw), for
+one method (``tune.make_method``: adam, lbfgs, cmaes, random, cmaes+adam) and one hyper-parameter
+(Adam's lr, also cmaes+adam's, CMA-ES's sigma0, the (1+1)-ES scale), on one training draw (``--batch`` perturbed plants of seed
+``draw``, ``--horizon`` s at ``--dt``; CMA-ES and the ES are also seeded with the draw; cmaes+adam
+switches after ``--switch`` generations), for
 ``--budget`` seconds of wall time in iterations (compilation excluded and recorded apart:
 ``tune.optimize(..., budget_s=)``).  The best design is then evaluated on two independent held-out
 samples (``--heldout-n`` plants each, seeds 1000 and 2000, 50 s at the default step, default
@@ -41,6 +42,7 @@ SECTION = "methods"  # RESULTS.md's section; ``--tag T``: runs, section and figu
 HELDOUT_SEEDS = (1000, 2000)
 HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale", "cmaes+adam": "lr"}
 LADDER_D = {"d10": 10, "d17": 17, "d45": 45, "d125": 125}  # d of each rung on yue2017
+CUTS = (60.0, 120.0, 300.0)  # earlier budgets the S table also reads off a longer run
 DEFAULT_HYPER = {"adam": 0.1, "lbfgs": 1.0, "cmaes": 0.5, "random": 0.5, "cmaes+adam": 1.0}
 
 
@@ -115,8 +117,10 @@ def run_one(spec: dict) -> dict:
     sc = scenario.as_float(presets.yue2017(dt=spec["dt"], t_final=spec["horizon"]))
     train = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(spec["batch"]), spec["draw"])
     kw = {HYPER[spec["method"]]: spec["hyper"]}
-    if spec["method"] in ("cmaes", "random"):
+    if spec["method"] in ("cmaes", "random", "cmaes+adam"):
         kw["seed"] = spec["draw"]
+    if spec.get("switch"):
+        kw["after"] = spec["switch"]
     if spec["method"] in ("adam", "lbfgs", "cmaes+adam"):
         kw["objective"] = spec["objective"]
     if spec.get("window"):
@@ -125,10 +129,7 @@ def run_one(spec: dict) -> dict:
         kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
     if spec.get("reject"):
         kw["reject"] = spec["reject"]
-    if spec["method"] == "cmaes+adam":  # CMA-ES (sigma0 0.5, seeded with the draw), then Adam
-        method = tune.Switch(tune.CMAES(seed=spec["draw"]), tune.make_method("adam", **kw), spec["switch"])
-    else:
-        method = tune.make_method(spec["method"], **kw)
+    method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
     row = {"key": key(spec), **spec, "d": space.size(st.u), "iters": st.it, "compile_s": st.compile_s,
@@ -262,6 +263,11 @@ def final(r: dict) -> float:
     return best_at(r["curve"], r["budget"])
 
 
+def cut(rs: list[dict], t: float) -> list[dict]:
+    """The runs as if their budget had been ``t`` s (the curve up to it; deterministic iterates)."""
+    return [dict(r, budget=t, curve=[c for c in r["curve"] if c[0] <= t]) for r in rs]
+
+
 def time_to(curve: list, target: float) -> float:
     for w, c in curve:
         if c <= target:
@@ -273,7 +279,8 @@ def label(r: dict) -> str:
     """The method as a row label: gradient methods with their objective (tune.OBJECTIVES)."""
     if r["method"] not in ("adam", "lbfgs", "cmaes+adam"):
         return r["method"]
-    return (f"{r['method']}/{r['objective']}" + (f"/after {r['switch']}" if r.get("switch") else "") + (f"/window {r['window']:g} s" if r.get("window") else "")
+    return (f"{r['method']}/{r['objective']}" + (f"/after {r['switch']}" if r.get("switch") else "")
+            + (f"/window {r['window']:g} s" if r.get("window") else "")
             + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else "")
             + (f"/reject {r['reject']:g}" if r.get("reject") else ""))
 
@@ -344,7 +351,10 @@ def cmd_report(args: argparse.Namespace) -> None:
         "(`tune.Gradient(smooth_vdot=VDOT, smooth_chat=CHAT)`, docs/methods.md); their costs are the exact model's, "
         "from one extra forward pass per iteration inside the budget."
         + (" Rows `adam/.../reject F` run with the excursion safeguard `tune.Gradient(reject=F)` (docs/methods.md)."
-           if any(r.get("reject") for r in rows) else ""),
+           if any(r.get("reject") for r in rows) else "")
+        + (" Rows `cmaes+adam/.../after N` run CMA-ES (sigma0 0.5) for N generations, then Adam from its best design "
+           "(`tune.Switch`, docs/methods.md); the gradient options apply to the Adam phase."
+           if any(r["method"] == "cmaes+adam" for r in rows) else ""),
         "",
         "### Hyper-parameter grid (median best training cost over draws at the end of the budget)",
         "",
@@ -377,13 +387,13 @@ def cmd_report(args: argparse.Namespace) -> None:
               "time to reach it (median curves over draws; 0 = the gradient never reached it within the budget). "
               "The next two columns turn it round: the time CMA-ES needs to reach the gradient's final median cost, "
               "as a fraction of the gradient's own time to it (< 1: CMA-ES gets there sooner). "
-              "Held-out ratio = gradient's median held-out mean cost ÷ CMA-ES's (both samples pooled).", "",
+              "Held-out ratio = gradient variant's median held-out mean cost ÷ CMA-ES's (both samples pooled).", "",
               "| d | budget s | gradient variant | target (CMA-ES final median) | S(d) | gradient's final median | "
               "CMA-ES time to it ÷ gradient's | held-out cost ratio grad/CMA-ES |",
               "|---|---|---|---|---|---|---|---|"]
     for rung, budget in sorted({(k[0], k[1]) for k in ch}, key=lambda k: (LADDER_D.get(k[0], 0), k[1])):
         c = ch.get((rung, budget, "cmaes"))
-        grads = [rs for k, rs in ch.items() if k[:2] == (rung, budget) and rs[0]["method"] in ("adam", "lbfgs")]
+        grads = [rs for k, rs in ch.items() if k[:2] == (rung, budget) and rs[0]["method"] in ("adam", "lbfgs", "cmaes+adam")]
         if not grads or not c:
             continue
         g = min(grads, key=lambda rs: float(np.median([final(r) for r in rs])))  # the best gradient variant
@@ -395,6 +405,11 @@ def cmd_report(args: argparse.Namespace) -> None:
 
         lines.append(f"| {g[0]['d']} | {budget:g} | {label(g[0])} | {fmt(target)} | {s:.2f} | {fmt(g_target)} | "
                      f"{1 / back if back > 0 else float('inf'):.3g} | {pooled(g) / pooled(c):.2f} |")
+        for t in [t for t in CUTS if t < budget]:  # the same runs cut at an earlier budget (no held-out there)
+            s, target = speedup(cut(g, t), cut(c, t))
+            back, g_target = speedup(cut(c, t), cut(g, t))
+            lines.append(f"| {g[0]['d']} | {t:g} (cut) | {label(g[0])} | {fmt(target)} | {s:.2f} | {fmt(g_target)} | "
+                         f"{1 / back if back > 0 else float('inf'):.3g} | — |")
     lines += ["", f"Figure: `docs/figures/{FIG.name}` (best training cost vs wall time, median and IQR over draws)."]
     write_section(SECTION, "\n".join(lines))
     plot(ch)

@@ -357,11 +357,16 @@ ADJOINTS = {"reverse": None, "forward": adjoint.Forward()}  # the settings' (and
 def make_method(settings: Mapping[str, Any]) -> Any:
     """The tune method object of a run's settings."""
     try:
-        if method_of(settings) == "adam":
+        name = method_of(settings)
+        if name in ("adam", "cmaes+adam"):
             opt = tune.make_optimizer(lr=settings["lr"], iters=settings["schedule_iters"], clip=settings["clip"])
             sv, sc = settings.get("smooth", (0.0, 0.0))
-            return tune.Gradient(opt=opt, adjoint=ADJOINTS[settings["mode"]], objective=settings["objective"],
+            grad = tune.Gradient(opt=opt, adjoint=ADJOINTS[settings["mode"]], objective=settings["objective"],
                                  smooth_vdot=sv, smooth_chat=sc, reject=settings.get("reject"))
+            if name == "adam":
+                return grad
+            options = dict(settings["method_options"])
+            return tune.Switch(tune.CMAES(**{k: v for k, v in options.items() if k != "after"}), grad, options["after"])
         options = dict(settings["method_options"])
         if "mode" in options:
             options["adjoint"] = ADJOINTS[options.pop("mode")]
@@ -507,7 +512,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
     write_log(out / LOG, log_rows)
     patience, budget_s = settings["patience"], settings.get("budget_s")
     if state.it < iters and state.stale < patience:
-        how = f"{settings['mode']} mode" if method_of(settings) in ("adam", "lbfgs") else "derivative-free"
+        how = f"{settings['mode']} mode" if method_of(settings) in ("adam", "lbfgs", "cmaes+adam") else "derivative-free"
         say(f"optimising {', '.join(space.names)} (d = {space.size(u0)}) with {method_of(settings)} ({how}), "
             f"iterations {state.it + 1}..{iters}" + (f", budget {budget_s:g} s" if budget_s else "") + "; compiling first")
     try:

@@ -1003,13 +1003,17 @@ class Switch:
                     inner=self.first.restore(data["inner"], u))
 
 
-METHODS = ("adam", "lbfgs", "cmaes", "random")
+METHODS = ("adam", "lbfgs", "cmaes", "random", "cmaes+adam")
 
 
 def make_method(name: str, **kw: Any) -> Any:
     """A method object by its CLI name: 'adam' (:class:`Gradient` with :func:`make_optimizer`;
-    keywords lr, iters, clip, adjoint, objective), 'lbfgs' (:class:`LBFGS`), 'cmaes' (:class:`CMAES`),
-    'random' (:class:`OnePlusOneES`)."""
+    keywords lr, iters, clip, and :class:`Gradient`'s), 'lbfgs' (:class:`LBFGS`), 'cmaes' (:class:`CMAES`),
+    'random' (:class:`OnePlusOneES`), 'cmaes+adam' (:class:`Switch`: CMA-ES with the keywords
+    sigma0, popsize, seed for ``after`` iterations, then 'adam' with the others)."""
+    if name == "cmaes+adam":
+        first = CMAES(**{k: kw.pop(k) for k in ("sigma0", "popsize", "seed") if k in kw})
+        return Switch(first, make_method("adam", **{k: v for k, v in kw.items() if k != "after"}), kw.get("after", 20))
     if name == "adam":
         opt = make_optimizer(kw.pop("lr", 0.1), kw.pop("iters", 100), kw.pop("clip", 1.0))
         return Gradient(opt=opt, **kw)
@@ -1216,7 +1220,7 @@ def tune_design(
     with ``seed``, or the nominal plant alone when ``uncertainty`` is None; ``horizon`` s at step ``dt``.
     names: the tuned parameters (default :func:`default_names` of the controller); bounds: overrides of
     their tuning bounds; method: :func:`make_method` name (CMA-ES with σ0 = 0.5 and the default
-    population; (1+1)-ES with scale 0.5; Adam / L-BFGS with their defaults); budget_s, patience, iters:
+    population; (1+1)-ES with scale 0.5; Adam / L-BFGS with their defaults; cmaes+adam: both); budget_s, patience, iters:
     when to stop (:func:`optimize`).  Returns (the best design's gains, info: names, d, iterations,
     wall_s, compile_s, train_cost_start, train_cost_best), the gains as full gains of ``sc`` (unbatched).
     """
@@ -1230,7 +1234,8 @@ def tune_design(
     space = GainSpace(names=names or default_names(sc.controller), bounds=bounds)
     train = space.explicit(train)
     base = jax.tree.map(lambda x: x[0], train.gains)
-    kw = {"cmaes": {"sigma0": 0.5, "popsize": None, "seed": seed}, "random": {"scale": 0.5, "seed": seed}}
+    kw = {"cmaes": {"sigma0": 0.5, "popsize": None, "seed": seed}, "random": {"scale": 0.5, "seed": seed},
+          "cmaes+adam": {"sigma0": 0.5, "seed": seed}}
     st = optimize(space, train, as_float(weights if weights is not None else CostWeights()), iters=iters,
                   method=make_method(method, **kw.get(method, {})), budget_s=budget_s, patience=patience)
     info = {"names": list(space.names), "d": space.size(st.best_u), "iterations": st.it,

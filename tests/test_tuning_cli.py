@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxdsc import runs
+from jaxdsc import runs, tune
 
 ROOT = Path(__file__).resolve().parents[1]
 # forward mode on two gains compiles in about half the time of the default reverse mode on seven
@@ -216,7 +216,7 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
     for opt in ("--preset", "--iters", "--batch", "--horizon", "--dt", "--eval-horizon", "--eval-dt", "--eval-batch",
                 "--seed", "--w-track", "--w-late", "--w-effort", "--w-chatter", "--w-sat", "--w-peak", "--v-limit",
                 "--v-soft", "--tune", "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet",
-                "--schedule-iters", "--init", "--method-seed", "--v-margin", "--reject"):
+                "--schedule-iters", "--init", "--method-seed", "--v-margin", "--reject", "--switch-after"):
         assert opt in text, opt
     # the defaults a new user gets: the setting of benchmarks/RESULTS.md "defaults-m23p50"
     args = cli.build_parser().parse_args([])
@@ -227,6 +227,13 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli._train_settings(cli.build_parser().parse_args(["--seed", "3"]))["method_options"]["seed"] == 3
     s = cli._train_settings(cli.build_parser().parse_args(["--seed", "3", "--method-seed", "7"]))
     assert s["seed"] == 3 and s["method_options"]["seed"] == 7
+    # cmaes+adam: CMA-ES's options and the switch point, then Adam from the usual Adam options
+    s = cli._train_settings(cli.build_parser().parse_args(
+        ["--method", "cmaes+adam", "--switch-after", "7", "--sigma0", "0.3", "--lr", "1", "--schedule-iters", "9",
+         "--smooth", "0,0.05", "--reject", "10"]))
+    m = runs.make_method(s)
+    assert isinstance(m, tune.Switch) and m.after == 7 and m.name == "cmaes+adam"
+    assert (m.first.sigma0, m.first.seed) == (0.3, 0) and (m.then.reject, m.then.smooth_chat) == (10.0, 0.05)
 
 
 def test_init_fine_tunes_from_an_earlier_run(full_run: Path, tmp_path: Path,

@@ -32,21 +32,18 @@ from jaxdsc import runs
 from jaxdsc._cli import nonneg_float as _nonneg_float
 from jaxdsc._cli import positive_float as _positive_float
 from jaxdsc._cli import positive_int as _positive_int
-from jaxdsc.tune import DEFAULT_TUNED
+from jaxdsc.tune import DEFAULT_TUNED, METHODS
 from jaxdsc.tune import default_names as default_tune  # --tune's default for --controller
 
 PROG = "optimize_gains.py"
-METHODS = ("adam", "lbfgs", "cmaes", "random")
 # The defaults follow benchmarks/RESULTS.md "defaults-m23p50" (docs/methods.md "The CLI's defaults"): CMA-ES on
 # the gains, K and the rule base with a 2-unit training margin, <= 250 generations, patience 50.
 DEFAULT_METHOD = "cmaes"
 DEFAULT_TUNE = DEFAULT_TUNED + ("K", "rules")  # the library's default gains, the observer gain and the rule base
 CONTROLLERS = ("dsc", "backstepping", "pid")
 
-
-CHECKPOINT, LOG, GAINS_JSON = runs.CHECKPOINT, runs.LOG, runs.GAINS_JSON
+CHECKPOINT, LOG, GAINS_JSON, HELDOUT_SEED_OFFSET = runs.CHECKPOINT, runs.LOG, runs.GAINS_JSON, runs.HELDOUT_SEED_OFFSET
 FIG_TRACKING, FIG_CONTROL = runs.FIG_TRACKING, runs.FIG_CONTROL
-HELDOUT_SEED_OFFSET = runs.HELDOUT_SEED_OFFSET
 
 # CLI option -> CostWeights field
 WEIGHT_OPTIONS = {"w_track": "track", "w_late": "late", "w_effort": "effort", "w_chatter": "chatter",
@@ -164,7 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
     o = p.add_argument_group("optimiser")
     o.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
                    help="adam: Adam on the batch gradient; lbfgs: L-BFGS with a backtracking line search "
-                        "(--objective mean|log); cmaes: CMA-ES (population evaluated as one batch); random: (1+1)-ES")
+                        "(--objective mean|log); cmaes: CMA-ES (population evaluated as one batch); random: (1+1)-ES; "
+                        "cmaes+adam: CMA-ES for --switch-after generations, then Adam from its best design")
+    o.add_argument("--switch-after", type=_positive_int, default=20, metavar="N", help="see cmaes+adam")
     o.add_argument("--budget-s", type=_positive_float, default=None, metavar="S",
                    help="wall-clock budget of the iterations in seconds (compilation excluded, reported apart); "
                         "the run also stops at --iters or by --patience")
@@ -289,12 +288,13 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _method_options(args: argparse.Namespace) -> dict[str, Any]:
-    """Keyword arguments of tune.make_method for a non-Adam method."""
-    if args.smooth is not None or args.reject is not None:
-        raise SettingsError("--smooth and --reject apply to --method adam only (options of its gradient steps)")
+    """Keyword arguments of tune.make_method for a non-Adam method (cmaes+adam: CMA-ES's, with 'after')."""
+    if "adam" not in args.method and (args.smooth is not None or args.reject is not None):
+        raise SettingsError("--smooth and --reject apply to --method adam and cmaes+adam only (gradient steps)")
     seed = args.seed if args.method_seed is None else args.method_seed
-    if args.method == "cmaes":
-        return {"sigma0": args.sigma0, "popsize": args.popsize, "seed": seed}
+    if "cmaes" in args.method:
+        return {"sigma0": args.sigma0, "popsize": args.popsize, "seed": seed,
+                **({"after": args.switch_after} if args.method == "cmaes+adam" else {})}
     if args.method == "random":
         return {"scale": args.sigma0, "seed": seed}
     if args.objective not in ("mean", "log"):

@@ -383,8 +383,9 @@ def cmd_report(args: argparse.Namespace) -> None:
                      f"{fmt(np.median(bc))} [{fmt(q1)}, {fmt(q3)}] | {med('cost')} | {med('rms_vs_paper')} | "
                      f"{med('share_v25')} | {med('p99_max_v')} |")
     lines += ["", "### Headline S(d)", "",
-              "S(d) = wall time CMA-ES needs to reach its own final median training cost ÷ the gradient's (Adam's) "
-              "time to reach it (median curves over draws; 0 = the gradient never reached it within the budget). "
+              "S(d) = wall time CMA-ES needs to reach its own final median training cost ÷ the gradient variant's "
+              "time to reach it (median curves over draws; 0 = it never reached it within the budget; one row per "
+              "variant, the lowest final median first). "
               "The next two columns turn it round: the time CMA-ES needs to reach the gradient's final median cost, "
               "as a fraction of the gradient's own time to it (< 1: CMA-ES gets there sooner). "
               "Held-out ratio = gradient variant's median held-out mean cost ÷ CMA-ES's (both samples pooled).", "",
@@ -396,20 +397,20 @@ def cmd_report(args: argparse.Namespace) -> None:
         grads = [rs for k, rs in ch.items() if k[:2] == (rung, budget) and rs[0]["method"] in ("adam", "lbfgs", "cmaes+adam")]
         if not grads or not c:
             continue
-        g = min(grads, key=lambda rs: float(np.median([final(r) for r in rs])))  # the best gradient variant
-        s, target = speedup(g, c)
-        back, g_target = speedup(c, g)  # the other way round: CMA-ES's time to the gradient's final median
 
         def pooled(rs: list) -> float:
             return float(np.median([r["heldout"][str(sd)]["cost"] for r in rs for sd in HELDOUT_SEEDS]))
 
-        lines.append(f"| {g[0]['d']} | {budget:g} | {label(g[0])} | {fmt(target)} | {s:.2f} | {fmt(g_target)} | "
-                     f"{1 / back if back > 0 else float('inf'):.3g} | {pooled(g) / pooled(c):.2f} |")
-        for t in [t for t in CUTS if t < budget]:  # the same runs cut at an earlier budget (no held-out there)
-            s, target = speedup(cut(g, t), cut(c, t))
-            back, g_target = speedup(cut(c, t), cut(g, t))
-            lines.append(f"| {g[0]['d']} | {t:g} (cut) | {label(g[0])} | {fmt(target)} | {s:.2f} | {fmt(g_target)} | "
-                         f"{1 / back if back > 0 else float('inf'):.3g} | — |")
+        def row(g: list, c: list, when: str, held: str) -> str:
+            s, target = speedup(g, c)
+            back, g_target = speedup(c, g)  # the other way round: CMA-ES's time to the gradient's final median
+            return (f"| {g[0]['d']} | {when} | {label(g[0])} | {fmt(target)} | {s:.2f} | {fmt(g_target)} | "
+                    f"{1 / back if back > 0 else float('inf'):.3g} | {held} |")
+
+        # every gradient variant, the lowest final median first; then the same runs cut at earlier budgets
+        for g in sorted(grads, key=lambda rs: float(np.median([final(r) for r in rs]))):
+            lines.append(row(g, c, f"{budget:g}", f"{pooled(g) / pooled(c):.2f}"))
+            lines += [row(cut(g, t), cut(c, t), f"{t:g} (cut)", "—") for t in CUTS if t < budget]
     lines += ["", f"Figure: `docs/figures/{FIG.name}` (best training cost vs wall time, median and IQR over draws)."]
     write_section(SECTION, "\n".join(lines))
     plot(ch)

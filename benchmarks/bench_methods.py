@@ -43,6 +43,7 @@ HELDOUT_SEEDS = (1000, 2000)
 HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale", "cmaes+adam": "lr"}
 LADDER_D = {"d10": 10, "d17": 17, "d45": 45, "d125": 125}  # d of each rung on yue2017
 CUTS = (60.0, 120.0, 300.0)  # earlier budgets the S table also reads off a longer run
+GRADIENT = ("adam", "lbfgs", "cmaes+adam")  # the methods that take gradient steps (objective, S's numerator)
 DEFAULT_HYPER = {"adam": 0.1, "lbfgs": 1.0, "cmaes": 0.5, "random": 0.5, "cmaes+adam": 1.0}
 
 
@@ -121,7 +122,7 @@ def run_one(spec: dict) -> dict:
         kw["seed"] = spec["draw"]
     if spec.get("switch"):
         kw["after"] = spec["switch"]
-    if spec["method"] in ("adam", "lbfgs", "cmaes+adam"):
+    if spec["method"] in GRADIENT:
         kw["objective"] = spec["objective"]
     if spec.get("window"):
         kw["horizon"] = spec["window"]
@@ -277,7 +278,7 @@ def time_to(curve: list, target: float) -> float:
 
 def label(r: dict) -> str:
     """The method as a row label: gradient methods with their objective (tune.OBJECTIVES)."""
-    if r["method"] not in ("adam", "lbfgs", "cmaes+adam"):
+    if r["method"] not in GRADIENT:
         return r["method"]
     return (f"{r['method']}/{r['objective']}" + (f"/after {r['switch']}" if r.get("switch") else "")
             + (f"/window {r['window']:g} s" if r.get("window") else "")
@@ -394,7 +395,7 @@ def cmd_report(args: argparse.Namespace) -> None:
               "|---|---|---|---|---|---|---|---|"]
     for rung, budget in sorted({(k[0], k[1]) for k in ch}, key=lambda k: (LADDER_D.get(k[0], 0), k[1])):
         c = ch.get((rung, budget, "cmaes"))
-        grads = [rs for k, rs in ch.items() if k[:2] == (rung, budget) and rs[0]["method"] in ("adam", "lbfgs", "cmaes+adam")]
+        grads = [rs for k, rs in ch.items() if k[:2] == (rung, budget) and rs[0]["method"] in GRADIENT]
         if not grads or not c:
             continue
 

@@ -358,15 +358,12 @@ def make_method(settings: Mapping[str, Any]) -> Any:
     """The tune method object of a run's settings."""
     try:
         name = method_of(settings)
-        if name in ("adam", "cmaes+adam"):
-            opt = tune.make_optimizer(lr=settings["lr"], iters=settings["schedule_iters"], clip=settings["clip"])
+        if name in ("adam", "cmaes+adam"):  # Adam from the run's own settings (cmaes+adam: CMA-ES's in method_options)
             sv, sc = settings.get("smooth", (0.0, 0.0))
-            grad = tune.Gradient(opt=opt, adjoint=ADJOINTS[settings["mode"]], objective=settings["objective"],
-                                 smooth_vdot=sv, smooth_chat=sc, reject=settings.get("reject"))
-            if name == "adam":
-                return grad
-            options = dict(settings["method_options"])
-            return tune.Switch(tune.CMAES(**{k: v for k, v in options.items() if k != "after"}), grad, options["after"])
+            return tune.make_method(name, lr=settings["lr"], iters=settings["schedule_iters"], clip=settings["clip"],
+                                    adjoint=ADJOINTS[settings["mode"]], objective=settings["objective"],
+                                    smooth_vdot=sv, smooth_chat=sc, reject=settings.get("reject"),
+                                    **settings.get("method_options", {}))
         options = dict(settings["method_options"])
         if "mode" in options:
             options["adjoint"] = ADJOINTS[options.pop("mode")]

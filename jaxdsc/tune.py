@@ -977,12 +977,11 @@ class Switch:
             self.then.warmup(space, u, opt_state["inner"], train, w)
 
     def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
-        if opt_state["phase"] == 1:
+        if opt_state["phase"] == 1 or opt_state["k"] == self.after:
+            if opt_state["phase"] == 0:  # the switch: the second method's first step, from the first's best
+                u = opt_state["best_u"]
+                opt_state = {"phase": 1, "inner": self.then.init(u)}
             r = self.then.step(space, u, opt_state["inner"], train, w)
-            return r._replace(opt_state={"phase": 1, "inner": r.opt_state}, row=dict(r.row, phase=1.0))
-        if opt_state["k"] == self.after:  # switch: the second method's first step, from the first's best
-            b = opt_state["best_u"]
-            r = self.then.step(space, b, self.then.init(b), train, w)
             return r._replace(opt_state={"phase": 1, "inner": r.opt_state}, row=dict(r.row, phase=1.0))
         r = self.first.step(space, u, opt_state["inner"], train, w)
         better = r.cost < opt_state["best"]
@@ -1013,7 +1012,8 @@ def make_method(name: str, **kw: Any) -> Any:
     sigma0, popsize, seed for ``after`` iterations, then 'adam' with the others)."""
     if name == "cmaes+adam":
         first = CMAES(**{k: kw.pop(k) for k in ("sigma0", "popsize", "seed") if k in kw})
-        return Switch(first, make_method("adam", **{k: v for k, v in kw.items() if k != "after"}), kw.get("after", 20))
+        after = kw.pop("after", 20)
+        return Switch(first, make_method("adam", **kw), after)
     if name == "adam":
         opt = make_optimizer(kw.pop("lr", 0.1), kw.pop("iters", 100), kw.pop("clip", 1.0))
         return Gradient(opt=opt, **kw)

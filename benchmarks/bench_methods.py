@@ -53,7 +53,6 @@ def key(spec: dict) -> str:
     return (k + (f"|w{spec['window']}" if spec.get("window") else "")
             + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else "")
             + (f"|r{spec['reject']:g}" if spec.get("reject") else "")
-            + (f"|l{','.join(f'{c:g}' for c in spec['line_search'])}" if spec.get("line_search") else "")
             + (f"|x{spec['switch']}" if spec.get("switch") else ""))
 
 
@@ -131,8 +130,6 @@ def run_one(spec: dict) -> dict:
         kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
     if spec.get("reject"):
         kw["reject"] = spec["reject"]
-    if spec.get("line_search"):
-        kw["line_search"] = tuple(spec["line_search"])
     method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
@@ -169,7 +166,6 @@ def parse_grid(text: str) -> dict[str, list[float]]:
 def specs(args: argparse.Namespace) -> list[dict]:
     grid = parse_grid(args.grid)
     smooth = [float(x) for x in args.smooth.split(",")] if args.smooth else None
-    line_search = [float(x) for x in args.line_search.split(",")] if args.line_search else None
     out = []
     for rung, method, draw in itertools.product(args.rungs.split(","), args.methods.split(","),
                                                 [int(d) for d in args.draws.split(",")]):
@@ -179,7 +175,6 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         "objective": args.objective, **({"window": args.window} if args.window else {}),
                         **({"smooth": smooth} if smooth else {}),
                         **({"reject": args.reject} if args.reject else {}),
-                        **({"line_search": line_search} if line_search else {}),
                         **({"switch": args.switch} if method == "cmaes+adam" else {})})
     return out
 
@@ -360,8 +355,8 @@ def cmd_report(args: argparse.Namespace) -> None:
         + (" Rows `adam/.../reject F` run with the excursion safeguard `tune.Gradient(reject=F)` (docs/methods.md)."
            if any(r.get("reject") for r in rows) else "")
         + (" Rows `.../line search C1,…,CK` move along the optimiser's step by the cheapest of its K multiples that "
-           "lowers the exact training cost, all K evaluated as one batch (`tune.Gradient(line_search=...)`, "
-           "docs/methods.md)." if any(r.get("line_search") for r in rows) else "")
+           "lowers the exact training cost, all K evaluated as one batch (`tune.Gradient(line_search=...)` of commit "
+           "78f7a42, not kept: docs/methods.md)." if any(r.get("line_search") for r in rows) else "")
         + (" Rows `cmaes+adam/.../after N` run CMA-ES (sigma0 0.5) for N generations, then Adam from its best design "
            "(`tune.Switch`, docs/methods.md); the gradient options apply to the Adam phase."
            if any(r["method"] == "cmaes+adam" for r in rows) else ""),
@@ -477,8 +472,6 @@ def main() -> None:
                    help="adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
     r.add_argument("--reject", type=float, default=None,
                    help="adam only: the excursion safeguard's factor (tune.Gradient.reject)")
-    r.add_argument("--line-search", default=None, metavar="C1,...,CK",
-                   help="adam only: the batched line search's step multipliers (tune.Gradient.line_search)")
     r.add_argument("--switch", type=int, default=20,
                    help="cmaes+adam: CMA-ES generations before Adam starts from its best design (tune.Switch)")
     r.add_argument("--jobs", type=int, default=2)

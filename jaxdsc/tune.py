@@ -644,16 +644,7 @@ class Gradient(_JittedStep):
     learning-rate schedule start over, so the steps warm up again) and every later step scaled by
     a further 1/2.  With a surrogate the exact cost is computed first, so a rejected
     iterate costs one forward pass and no gradient.  The method's state then holds the optimiser
-    state, the best iterate, its cost and the step scale.
-
-    ``line_search``: step multipliers c_1 … c_K (None: off), a line search along the optimiser's
-    step Δ on the exact training cost, all trial points in one batch.  Each iteration evaluates
-    u + s c_i Δ for every i as one batch-last scan of K × B loops (:func:`evaluate_population`) and
-    moves to the cheapest if it costs less than u; the scale s then becomes s c_i.  If none does,
-    u stays and s becomes s min(c).  So the training cost never rises and the step adapts to the
-    walls of the cost (the peak penalty) that a local gradient does not see.  The state holds the
-    optimiser state, s and the cost of u; only the first iteration spends a forward pass on u.
-    Excludes ``reject``."""
+    state, the best iterate, its cost and the step scale."""
 
     opt: optax.GradientTransformation = dataclasses.field(default_factory=make_optimizer)
     adjoint: Adjoint | None = None
@@ -664,20 +655,10 @@ class Gradient(_JittedStep):
     name: str = "adam"
     workers: int | None = None
     reject: float | None = None
-    line_search: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.reject is not None and (isinstance(self.reject, bool) or not float(self.reject) >= 1):
             raise ValueError(f"Gradient.reject (CLI --reject) must be None or a number >= 1 (got {self.reject!r})")
-        ls = self.line_search
-        if ls is not None:
-            if (not isinstance(ls, tuple) or not ls or any(isinstance(c, bool) or not isinstance(c, (int, float))
-                                                          or not 0 < c < math.inf for c in ls)):
-                raise ValueError("Gradient.line_search (CLI --line-search) must be None or a non-empty tuple of "
-                                 f"positive finite step multipliers (got {ls!r})")
-            if self.reject is not None:
-                raise ValueError("Gradient.line_search and Gradient.reject (CLI --line-search, --reject) "
-                                 "exclude each other: give one")
 
     @property
     def exact(self) -> bool:
@@ -688,25 +669,17 @@ class Gradient(_JittedStep):
         return functools.partial(_gradient_iteration, space, self)
 
     def init(self, u: dict[str, Array]) -> Any:
-        f = jnp.result_type(float)  # the dtype of the costs (float64 under jax_enable_x64)
-        if self.line_search is not None:  # the cost of u is not known yet
-            return {"opt": self.opt.init(u), "scale": jnp.asarray(1.0, f), "j": jnp.asarray(jnp.inf, f)}
         if self.reject is None:
             return self.opt.init(u)
+        f = jnp.result_type(float)  # the dtype of the costs (float64 under jax_enable_x64)
         return {"opt": self.opt.init(u), "best_u": u, "best": jnp.asarray(jnp.inf, f), "scale": jnp.asarray(1.0, f)}
 
     def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
-        plain = self.reject is None and self.line_search is None
-        _warm(self._f(space), u, opt_state if plain else opt_state["opt"], train, w)
-        if not self.exact or self.line_search is not None:
+        _warm(self._f(space), u, opt_state if self.reject is None else opt_state["opt"], train, w)
+        if not self.exact:
             jax.block_until_ready(batch_cost(space)(u, train, w))
-        if self.line_search is not None:
-            jax.block_until_ready(evaluate_population(space, broadcast(u, len(self.line_search)), train, w,
-                                                      self.workers))
 
     def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
-        if self.line_search is not None:
-            return self._search(space, u, opt_state, train, w)
         guard = opt_state if self.reject is not None else None
         row: dict[str, float] = {}
         if not self.exact:  # the exact training cost of u: reported, and judged, instead of the surrogate's
@@ -743,33 +716,6 @@ class Gradient(_JittedStep):
         scale = guard["scale"] * 0.5
         guard = dict(guard, opt=self.opt.init(guard["best_u"]), scale=scale)
         return Step(u, float(j), guard["best_u"], guard, sims, dict(row, rejected=1.0, step_scale=float(scale)))
-
-    def _search(self, space: GainSpace, u: dict[str, Array], st: dict, train: Scenario, w: CostWeights) -> Step:
-        """One iteration with :attr:`line_search`: the gradient at u, then its K trial points at once."""
-        nb, k = _nb(train), len(self.line_search)
-        jg, auxg, grad, u_opt, inner = self._f(space)(u, st["opt"], train, w)
-        share = 1.0 if self.horizon is None else self.horizon / train.config.t_final
-        sims = nb * share + k * nb  # the gradient (a window counts as its share of the horizon) and the trials
-        j_u, first = st["j"], not math.isfinite(float(st["j"]))
-        if first:  # the first iteration: the exact cost of u itself (the gradient's, when it is exact)
-            j_u, aux_u = (jg, auxg) if self.exact else batch_cost(space)(u, train, w)
-            sims += 0 if self.exact else nb
-        c = jnp.asarray(self.line_search, j_u.dtype) * st["scale"]
-        cand = jax.tree.map(lambda a, b: a[None] + c.reshape((-1,) + (1,) * a.ndim).astype(a.dtype) * (b - a)[None],
-                            u, u_opt)
-        jm, aux = evaluate_population(space, cand, train, w, self.workers)
-        i = int(np.argmin(np.where(np.isfinite(np.asarray(jm)), np.asarray(jm), np.inf)))
-        better = bool(jm[i] < j_u)  # (a trial that is not finite is never better)
-        scale = st["scale"] * (self.line_search[i] if better else min(self.line_search))
-        new = {"opt": inner, "scale": jnp.asarray(scale, j_u.dtype), "j": jm[i] if better else j_u}
-        row = {"grad_norm": float(optax.tree.norm(grad)), "line_step": float(c[i]) if better else 0.0,
-               "step_scale": float(scale), **({} if self.exact else {"surrogate_cost": float(jg)})}
-        if first and not better:  # u itself was evaluated in this iteration and stays the best of it
-            return Step(u, float(j_u), u, new, sims, dict(_row(aux_u), **row))
-        u_i = jax.tree.map(lambda x: x[i], cand)
-        row.update(diverged_frac=float(np.mean(np.asarray(aux["diverged"])[i])),
-                   rms_z1=float(np.mean(np.asarray(aux["rms_z1"])[i])))
-        return Step(u_i, float(jm[i]), u_i if better else u, new, sims, row)
 
     def surrogate(self, train: Scenario) -> Scenario:
         """The training batch the gradient is taken on (``horizon``, smoothing), validated."""

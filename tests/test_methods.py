@@ -189,66 +189,6 @@ def test_gradient_reject_goes_back_to_the_best_iterate_and_halves_the_step():
         tune.Gradient(reject=0.5)
 
 
-def test_gradient_line_search_takes_the_cheapest_trial_that_lowers_the_cost():
-    """Gradient(line_search=C): each iteration evaluates u + s c Δ for every c in C as one batch and
-    moves to the cheapest if it beats u (s ← s c), else stays (s ← s min C).  Checked against that
-    rule written out with single batch costs (a counting-step optimiser, so every Δ is known);
-    resume == uninterrupted; the refusals (forward mode on one gain)."""
-    sc, train, w = _problem()
-    space = tune.GainSpace(names=("lam",))
-    u0 = tune.start_point(space, sc)
-    cost = tune.batch_cost(space)
-
-    def j(lam):
-        return float(cost({"lam": lam}, space.explicit(train), w)[0])
-
-    # a descent direction whose steps soon overshoot, so both branches of the rule are taken
-    delta = min((0.6, -0.6), key=lambda d: j(u0["lam"] + d))
-    C = (0.5, 1.0, 2.0)
-
-    def method():
-        return tune.Gradient(opt=_counting_step(delta), adjoint=jaxdsc.Forward(), line_search=C)
-
-    m = method()
-    n_it = 5
-    h = tune.optimize(space, train, w, n_it, m, tune.init(space, sc, m), patience=100).history
-    lam, s, jl, stayed = u0["lam"], 1.0, j(u0["lam"]), 0
-    for n, row in enumerate(h, start=1):  # the rule, one trial at a time
-        trials = [j(lam + s * c * n * delta) for c in C]
-        i = int(np.argmin(trials))
-        if trials[i] < jl:
-            lam, jl, s = lam + s * C[i] * n * delta, trials[i], s * C[i]
-            assert row["cost"] == pytest.approx(trials[i], rel=1e-5) and row["line_step"] == pytest.approx(s)
-        else:
-            stayed += 1
-            s *= min(C)
-            assert row["line_step"] == 0.0
-            assert row["cost"] == pytest.approx(jl if n == 1 else trials[i], rel=1e-5)
-        assert row["step_scale"] == pytest.approx(s)
-    assert 0 < stayed < n_it  # both branches were taken
-    best = [min(r["cost"] for r in h[: k + 1]) for k in range(n_it)]
-    assert [r["best_cost"] for r in h] == best
-    # 2 plants: one gradient and 3 trials per iteration (the exact gradient gives the cost of u)
-    assert [h[0]["sims"], h[1]["sims"] - h[0]["sims"]] == [2 + 6, 2 + 6]
-    # with a surrogate (a window of half the horizon) the trials stay exact: the same costs (the
-    # counting step ignores the gradient), and the first iteration one forward pass of u more
-    m = tune.Gradient(opt=_counting_step(delta), adjoint=jaxdsc.Forward(), line_search=C, horizon=0.05)
-    hs = tune.optimize(space, train, w, 3, m, tune.init(space, sc, m), patience=100).history
-    assert [r["cost"] for r in hs] == pytest.approx([r["cost"] for r in h[:3]], rel=1e-6)
-    assert [hs[0]["sims"], hs[1]["sims"] - hs[0]["sims"]] == [1 + 2 + 6, 1 + 6]
-    half = tune.optimize(space, train, w, 2, m, tune.init(space, sc, m), patience=100)
-    m2 = method()
-    resumed = tune.optimize(space, train, w, n_it, m2,
-                            tune.state_from_payload(pickle.loads(pickle.dumps(tune.state_to_payload(half, m))), m2),
-                            patience=100)
-    assert [r["cost"] for r in resumed.history] == [r["cost"] for r in h]
-    for bad in ((), (0.0, 1.0), (1.0, float("inf")), [1.0], (True,)):
-        with pytest.raises(ValueError, match="line_search"):
-            tune.Gradient(line_search=bad)
-    with pytest.raises(ValueError, match="exclude"):
-        tune.Gradient(line_search=C, reject=10.0)
-
-
 def test_switch_runs_the_first_method_then_the_second_from_its_best():
     """tune.Switch(first, then, after): ``after`` iterations of CMA-ES, then Adam from the best
     design CMA-ES evaluated, each phase the same iterates as the method run alone; resume ==

@@ -11,6 +11,8 @@ import json
 import math
 import os
 import secrets
+import signal
+import threading
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -22,21 +24,47 @@ def atomic_open(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
 
     The temporary file lives next to ``path`` (same file system, so ``os.replace`` is atomic),
     is created with mode 0o666 minus the umask (like a plain ``open``), is fsynced before the
-    rename and is removed if the block raises.
+    rename and is removed if the block raises.  A Ctrl-C (SIGINT) that arrives during the write is
+    held back until the file is in place (:func:`sigint_deferred`), so an interrupted run keeps the
+    checkpoint it was writing and reports a plain ``KeyboardInterrupt``.
     """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    with sigint_deferred():
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                yield f
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
+
+
+@contextlib.contextmanager
+def sigint_deferred() -> Iterator[None]:
+    """Hold back Python's ``KeyboardInterrupt`` for the block and raise it when the block ends.
+
+    A SIGINT inside a library write (``np.savez``'s zip stream) would otherwise surface as that
+    library's own error (``ValueError: Can't close the ZIP file ...``) and lose the file.  Only
+    Python's default handler in the main thread is replaced; elsewhere, and where a program installed
+    its own handler or ignores SIGINT, the block runs as it is.
+    """
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+    caught: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
     try:
-        with os.fdopen(fd, "wb") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if caught:
+        raise KeyboardInterrupt
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:

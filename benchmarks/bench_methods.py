@@ -53,7 +53,8 @@ def key(spec: dict) -> str:
     return (k + (f"|w{spec['window']}" if spec.get("window") else "")
             + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else "")
             + (f"|r{spec['reject']:g}" if spec.get("reject") else "")
-            + (f"|x{spec['switch']}" if spec.get("switch") else ""))
+            + (f"|x{spec['switch']}" if spec.get("switch") else "")
+            + ("|keep" if spec.get("keep_state") else ""))
 
 
 def use_tag(tag: str | None) -> None:
@@ -130,6 +131,8 @@ def run_one(spec: dict) -> dict:
         kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
     if spec.get("reject"):
         kw["reject"] = spec["reject"]
+    if spec.get("keep_state"):
+        kw["restart"] = False
     method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
@@ -175,6 +178,7 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         "objective": args.objective, **({"window": args.window} if args.window else {}),
                         **({"smooth": smooth} if smooth else {}),
                         **({"reject": args.reject} if args.reject else {}),
+                        **({"keep_state": True} if args.keep_state else {}),
                         **({"switch": args.switch} if method == "cmaes+adam" else {})})
     return out
 
@@ -284,6 +288,7 @@ def label(r: dict) -> str:
             + (f"/window {r['window']:g} s" if r.get("window") else "")
             + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else "")
             + (f"/reject {r['reject']:g}" if r.get("reject") else "")
+            + ("/keep state" if r.get("keep_state") else "")
             + (f"/line search {','.join(f'{c:g}' for c in r['line_search'])}" if r.get("line_search") else ""))
 
 
@@ -472,6 +477,8 @@ def main() -> None:
                    help="adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
     r.add_argument("--reject", type=float, default=None,
                    help="adam only: the excursion safeguard's factor (tune.Gradient.reject)")
+    r.add_argument("--keep-state", action="store_true",
+                   help="adam only: a rejection keeps the optimiser's state (tune.Gradient(restart=False))")
     r.add_argument("--switch", type=int, default=20,
                    help="cmaes+adam: CMA-ES generations before Adam starts from its best design (tune.Switch)")
     r.add_argument("--jobs", type=int, default=2)

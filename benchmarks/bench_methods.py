@@ -53,8 +53,7 @@ def key(spec: dict) -> str:
     return (k + (f"|w{spec['window']}" if spec.get("window") else "")
             + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else "")
             + (f"|r{spec['reject']:g}" if spec.get("reject") else "")
-            + (f"|x{spec['switch']}" if spec.get("switch") else "")
-            + ("|keep" if spec.get("keep_state") else ""))
+            + (f"|x{spec['switch']}" if spec.get("switch") else ""))
 
 
 def use_tag(tag: str | None) -> None:
@@ -131,8 +130,6 @@ def run_one(spec: dict) -> dict:
         kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
     if spec.get("reject"):
         kw["reject"] = spec["reject"]
-    if spec.get("keep_state"):
-        kw["restart"] = False
     method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
@@ -178,7 +175,6 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         "objective": args.objective, **({"window": args.window} if args.window else {}),
                         **({"smooth": smooth} if smooth else {}),
                         **({"reject": args.reject} if args.reject else {}),
-                        **({"keep_state": True} if args.keep_state else {}),
                         **({"switch": args.switch} if method == "cmaes+adam" else {})})
     return out
 
@@ -362,6 +358,9 @@ def cmd_report(args: argparse.Namespace) -> None:
         + (" Rows `.../line search C1,…,CK` move along the optimiser's step by the cheapest of its K multiples that "
            "lowers the exact training cost, all K evaluated as one batch (`tune.Gradient(line_search=...)` of commit "
            "78f7a42, not kept: docs/methods.md)." if any(r.get("line_search") for r in rows) else "")
+        + (" Rows `.../keep state` keep Adam's state through a rejection instead of starting it afresh "
+           "(`tune.Gradient(restart=False)` of commit fbd362c, not kept: docs/methods.md)."
+           if any(r.get("keep_state") for r in rows) else "")
         + (" Rows `cmaes+adam/.../after N` run CMA-ES (sigma0 0.5) for N generations, then Adam from its best design "
            "(`tune.Switch`, docs/methods.md); the gradient options apply to the Adam phase."
            if any(r["method"] == "cmaes+adam" for r in rows) else ""),
@@ -477,8 +476,6 @@ def main() -> None:
                    help="adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
     r.add_argument("--reject", type=float, default=None,
                    help="adam only: the excursion safeguard's factor (tune.Gradient.reject)")
-    r.add_argument("--keep-state", action="store_true",
-                   help="adam only: a rejection keeps the optimiser's state (tune.Gradient(restart=False))")
     r.add_argument("--switch", type=int, default=20,
                    help="cmaes+adam: CMA-ES generations before Adam starts from its best design (tune.Switch)")
     r.add_argument("--jobs", type=int, default=2)

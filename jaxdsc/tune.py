@@ -644,9 +644,7 @@ class Gradient(_JittedStep):
     learning-rate schedule start over, so the steps warm up again) and every later step scaled by
     a further 1/2.  With a surrogate the exact cost is computed first, so a rejected
     iterate costs one forward pass and no gradient.  The method's state then holds the optimiser
-    state, the best iterate, its cost and the step scale.  ``restart=False`` keeps the optimiser
-    state through a rejection (the moments and the schedule's count of the last accepted iterate):
-    only the iterate returns to the best and the step scale halves, so no warmup starts over."""
+    state, the best iterate, its cost and the step scale."""
 
     opt: optax.GradientTransformation = dataclasses.field(default_factory=make_optimizer)
     adjoint: Adjoint | None = None
@@ -657,13 +655,10 @@ class Gradient(_JittedStep):
     name: str = "adam"
     workers: int | None = None
     reject: float | None = None
-    restart: bool = True
 
     def __post_init__(self) -> None:
         if self.reject is not None and (isinstance(self.reject, bool) or not float(self.reject) >= 1):
             raise ValueError(f"Gradient.reject (CLI --reject) must be None or a number >= 1 (got {self.reject!r})")
-        if not isinstance(self.restart, bool):
-            raise ValueError(f"Gradient.restart must be True or False (got {self.restart!r})")
 
     @property
     def exact(self) -> bool:
@@ -717,10 +712,9 @@ class Gradient(_JittedStep):
         return not math.isfinite(float(j)) or float(j) > self.reject * float(guard["best"])
 
     def _back(self, u: dict[str, Array], j: Array, guard: dict, sims: float, row: dict) -> Step:
-        """A rejected iterate: the next one is the best iterate, with a fresh optimiser state (``restart``) and half
-        the step scale."""
+        """A rejected iterate: the next one is the best iterate, with a fresh optimiser state and half the step scale."""
         scale = guard["scale"] * 0.5
-        guard = dict(guard, opt=self.opt.init(guard["best_u"]) if self.restart else guard["opt"], scale=scale)
+        guard = dict(guard, opt=self.opt.init(guard["best_u"]), scale=scale)
         return Step(u, float(j), guard["best_u"], guard, sims, dict(row, rejected=1.0, step_scale=float(scale)))
 
     def surrogate(self, train: Scenario) -> Scenario:

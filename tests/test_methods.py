@@ -185,16 +185,8 @@ def test_gradient_reject_goes_back_to_the_best_iterate_and_halves_the_step():
     assert "grad_norm" not in hs[1] and "grad_norm" in hs[2]
     # 2 plants: the rejected iterate 2 simulations, the next 2 + 2 × 0.5 (the window is half the horizon)
     assert [hs[1]["sims"] - hs[0]["sims"], hs[2]["sims"] - hs[1]["sims"]] == [2, 3]
-    # restart=False keeps the optimiser's state through the rejection: from the start again, its next update
-    # is the second one (2 × delta, halved), so the iterate after it is the rejected one again
-    m = tune.Gradient(opt=_counting_step(delta), adjoint=jaxdsc.Forward(), reject=1.0, restart=False)
-    hk = tune.optimize(space, train, w, 4, m, tune.init(space, sc, m), patience=100).history
-    assert [r["cost"] for r in hk[:3]] == [r["cost"] for r in h[:3]]
-    assert hk[3]["cost"] == h[1]["cost"] and [r["rejected"] for r in hk] == [0.0, 1.0, 0.0, 1.0]
     with pytest.raises(ValueError, match="reject"):
         tune.Gradient(reject=0.5)
-    with pytest.raises(ValueError, match="restart"):
-        tune.Gradient(reject=10, restart=0)
 
 
 def test_switch_runs_the_first_method_then_the_second_from_its_best():

@@ -1,10 +1,11 @@
 """Gradient vs derivative-free tuning at equal wall time, along the design-space ladder (issue #13).
 
 Every run tunes one rung of ``tune.LADDER`` (d = 10, 17, 45, 125 tuned scalars on yue2017) with
-one method (``tune.make_method``: adam, lbfgs, cmaes, random, cmaes+adam) and one hyper-parameter
-(Adam's lr, also cmaes+adam's, CMA-ES's sigma0, the (1+1)-ES scale), on one training draw (``--batch`` perturbed plants of seed
-``draw``, ``--horizon`` s at ``--dt``; CMA-ES and the ES are also seeded with the draw; cmaes+adam
-switches after ``--switch`` generations), for
+one method (``tune.make_method``: adam, lbfgs, cmaes, random, cmaes+adam; also cmaes+lbfgs, built here)
+and one hyper-parameter (Adam's lr, also cmaes+adam's, CMA-ES's sigma0, the (1+1)-ES scale, L-BFGS's
+max_step), on one training draw (``--batch`` perturbed plants of seed ``draw``, ``--horizon`` s at ``--dt``;
+CMA-ES and the ES are also seeded with the draw; cmaes+adam and cmaes+lbfgs switch after ``--switch``
+generations), for
 ``--budget`` seconds of wall time in iterations (compilation excluded and recorded apart:
 ``tune.optimize(..., budget_s=)``).  The best design is then evaluated on two independent held-out
 samples (``--heldout-n`` plants each, seeds 1000 and 2000, 50 s at the default step, default
@@ -40,11 +41,12 @@ PAPER_CACHE = HERE / "methods_paper.json"  # the paper gains' held-out metrics, 
 FIG = HERE.parent / "docs" / "figures" / "methods.png"
 SECTION = "methods"  # RESULTS.md's section; ``--tag T``: runs, section and figure of a separate comparison
 HELDOUT_SEEDS = (1000, 2000)
-HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale", "cmaes+adam": "lr"}
+HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale", "cmaes+adam": "lr",
+         "cmaes+lbfgs": "max_step"}
 LADDER_D = {"d10": 10, "d17": 17, "d45": 45, "d125": 125}  # d of each rung on yue2017
 CUTS = (60.0, 120.0, 300.0)  # earlier budgets the S table also reads off a longer run
-GRADIENT = ("adam", "lbfgs", "cmaes+adam")  # the methods that take gradient steps (objective, S's numerator)
-DEFAULT_HYPER = {"adam": 0.1, "lbfgs": 1.0, "cmaes": 0.5, "random": 0.5, "cmaes+adam": 1.0}
+GRADIENT = ("adam", "lbfgs", "cmaes+adam", "cmaes+lbfgs")  # the methods that take gradient steps (objective, S's numerator)
+DEFAULT_HYPER = {"adam": 0.1, "lbfgs": 1.0, "cmaes": 0.5, "random": 0.5, "cmaes+adam": 1.0, "cmaes+lbfgs": 1.0}
 
 
 def key(spec: dict) -> str:
@@ -118,7 +120,7 @@ def run_one(spec: dict) -> dict:
     sc = scenario.as_float(presets.yue2017(dt=spec["dt"], t_final=spec["horizon"]))
     train = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(spec["batch"]), spec["draw"])
     kw = {HYPER[spec["method"]]: spec["hyper"]}
-    if spec["method"] in ("cmaes", "random", "cmaes+adam"):
+    if spec["method"] in ("cmaes", "random", "cmaes+adam", "cmaes+lbfgs"):
         kw["seed"] = spec["draw"]
     if spec.get("switch"):
         kw["after"] = spec["switch"]
@@ -130,7 +132,11 @@ def run_one(spec: dict) -> dict:
         kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
     if spec.get("reject"):
         kw["reject"] = spec["reject"]
-    method = tune.make_method(spec["method"], **kw)
+    if spec["method"] == "cmaes+lbfgs":  # a benchmark-only variant (measured, not kept in the library)
+        after = kw.pop("after")
+        method = tune.Switch(tune.CMAES(sigma0=0.5, seed=kw.pop("seed")), tune.LBFGS(**kw), after)
+    else:
+        method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
     row = {"key": key(spec), **spec, "d": space.size(st.u), "iters": st.it, "compile_s": st.compile_s,
@@ -175,7 +181,7 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         "objective": args.objective, **({"window": args.window} if args.window else {}),
                         **({"smooth": smooth} if smooth else {}),
                         **({"reject": args.reject} if args.reject else {}),
-                        **({"switch": args.switch} if method == "cmaes+adam" else {})})
+                        **({"switch": args.switch} if method.startswith("cmaes+") else {})})
     return out
 
 
@@ -363,7 +369,11 @@ def cmd_report(args: argparse.Namespace) -> None:
            if any(r.get("keep_state") for r in rows) else "")
         + (" Rows `cmaes+adam/.../after N` run CMA-ES (sigma0 0.5) for N generations, then Adam from its best design "
            "(`tune.Switch`, docs/methods.md); the gradient options apply to the Adam phase."
-           if any(r["method"] == "cmaes+adam" for r in rows) else ""),
+           if any(r["method"] == "cmaes+adam" for r in rows) else "")
+        + (" Rows `cmaes+lbfgs/.../after N` run CMA-ES (sigma0 0.5) for N generations, then L-BFGS (`tune.LBFGS`, "
+           "max_step the hyper-parameter, its backtracking line search on batch costs) from its best design: a "
+           "benchmark-only variant, not kept (docs/methods.md)." if any(r["method"] == "cmaes+lbfgs" for r in rows)
+           else ""),
         "",
         "### Hyper-parameter grid (median best training cost over draws at the end of the budget)",
         "",

@@ -55,6 +55,7 @@ def key(spec: dict) -> str:
     return (k + (f"|w{spec['window']}" if spec.get("window") else "")
             + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else "")
             + (f"|r{spec['reject']:g}" if spec.get("reject") else "")
+            + (f"|g{spec['grad_dt']:g}" if spec.get("grad_dt") else "")
             + (f"|x{spec['switch']}" if spec.get("switch") else ""))
 
 
@@ -128,6 +129,8 @@ def run_one(spec: dict) -> dict:
         kw["objective"] = spec["objective"]
     if spec.get("window"):
         kw["horizon"] = spec["window"]
+    if spec.get("grad_dt"):
+        kw["dt"] = spec["grad_dt"]
     if spec.get("smooth"):
         kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
     if spec.get("reject"):
@@ -179,6 +182,7 @@ def specs(args: argparse.Namespace) -> list[dict]:
             out.append({"rung": rung, "method": method, "hyper": h, "draw": draw, "budget": args.budget,
                         "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "heldout_n": args.heldout_n,
                         "objective": args.objective, **({"window": args.window} if args.window else {}),
+                        **({"grad_dt": args.grad_dt} if args.grad_dt else {}),
                         **({"smooth": smooth} if smooth else {}),
                         **({"reject": args.reject} if args.reject else {}),
                         **({"switch": args.switch} if method.startswith("cmaes+") else {})})
@@ -249,6 +253,25 @@ def cmd_reeval(args: argparse.Namespace) -> None:
               f"{[round(v['cost'], 4) for v in new.values()]} ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
+def cmd_rescore(args: argparse.Namespace) -> None:
+    """Print each stored run's best design scored on its own training plants at another RK4 step
+    ``args.dt`` (the training objective, as the curves show it): whether a design tuned at a coarse step
+    keeps its cost at the fine one."""
+    import jax.numpy as jnp
+
+    from jaxdsc import montecarlo, presets, scenario, tune
+
+    print(f"| d | method | draw | dt trained | best cost at it | at dt {args.dt:g} | iterations |\n|---|---|---|---|---|---|---|")
+    for r in load():
+        space = tune.GainSpace.ladder(r["rung"])
+        sc = scenario.as_float(presets.yue2017(dt=args.dt, t_final=r["horizon"]))
+        train = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(r["batch"]), r["draw"])
+        u = {k: jnp.asarray(v, jnp.float32) for k, v in r["best_u"].items()}
+        j = float(tune.batch_cost(space)(u, space.explicit(train), tune.CostWeights())[0])
+        print(f"| {r['d']} | {label(r)} | {r['draw']} | {r['dt']:g} | {r['best_cost']:.4g} | {j:.4g} | {r['iters']} |",
+              flush=True)
+
+
 # ----------------------------------------------------------------------------------------------
 # report
 # ----------------------------------------------------------------------------------------------
@@ -288,6 +311,7 @@ def label(r: dict) -> str:
         return r["method"]
     return (f"{r['method']}/{r['objective']}" + (f"/after {r['switch']}" if r.get("switch") else "")
             + (f"/window {r['window']:g} s" if r.get("window") else "")
+            + (f"/gradient dt {r['grad_dt']:g} s" if r.get("grad_dt") else "")
             + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else "")
             + (f"/reject {r['reject']:g}" if r.get("reject") else "")
             + ("/keep state" if r.get("keep_state") else "")
@@ -482,6 +506,8 @@ def main() -> None:
     r.add_argument("--objective", default="log", help="gradient objective of adam/lbfgs (tune.OBJECTIVES)")
     r.add_argument("--window", type=float, default=None,
                    help="adam only: gradient over the first WINDOW s of the training horizon (tune.Gradient.horizon)")
+    r.add_argument("--grad-dt", type=float, default=None, metavar="DT",
+                   help="adam only: gradient at the coarser RK4 step DT s, the cost judged at --dt (tune.Gradient.dt)")
     r.add_argument("--smooth", default=None, metavar="VDOT,CHAT",
                    help="adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
     r.add_argument("--reject", type=float, default=None,
@@ -495,6 +521,8 @@ def main() -> None:
     rp = sub.add_parser("report")
     rp.add_argument("--machine", default=None, help="the header's machine line, when the runs were made elsewhere")
     sub.add_parser("reeval", help="score the stored designs again with today's evaluation cost")
+    rs = sub.add_parser("rescore", help="score the stored designs on their training plants at another step")
+    rs.add_argument("--dt", type=float, default=5e-4)
     args = ap.parse_args()
     use_tag(args.tag)
     if args.cmd == "run":
@@ -503,6 +531,8 @@ def main() -> None:
         cmd_job(args.spec)
     elif args.cmd == "reeval":
         cmd_reeval(args)
+    elif args.cmd == "rescore":
+        cmd_rescore(args)
     else:
         cmd_report(args)
 

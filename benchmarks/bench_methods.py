@@ -129,8 +129,6 @@ def run_one(spec: dict) -> dict:
         kw["objective"] = spec["objective"]
     if spec.get("window"):
         kw["horizon"] = spec["window"]
-    if spec.get("grad_dt"):
-        kw["dt"] = spec["grad_dt"]
     if spec.get("smooth"):
         kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
     if spec.get("reject"):
@@ -182,7 +180,6 @@ def specs(args: argparse.Namespace) -> list[dict]:
             out.append({"rung": rung, "method": method, "hyper": h, "draw": draw, "budget": args.budget,
                         "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "heldout_n": args.heldout_n,
                         "objective": args.objective, **({"window": args.window} if args.window else {}),
-                        **({"grad_dt": args.grad_dt} if args.grad_dt else {}),
                         **({"smooth": smooth} if smooth else {}),
                         **({"reject": args.reject} if args.reject else {}),
                         **({"switch": args.switch} if method.startswith("cmaes+") else {})})
@@ -388,6 +385,9 @@ def cmd_report(args: argparse.Namespace) -> None:
         + (" Rows `.../line search C1,…,CK` move along the optimiser's step by the cheapest of its K multiples that "
            "lowers the exact training cost, all K evaluated as one batch (`tune.Gradient(line_search=...)` of commit "
            "78f7a42, not kept: docs/methods.md)." if any(r.get("line_search") for r in rows) else "")
+        + (" Rows `.../gradient dt DT s` take the gradient at the coarser RK4 step DT, the cost judged at the training "
+           "step (`tune.Gradient(dt=...)` of commit 4f407fd, not kept: docs/methods.md)."
+           if any(r.get("grad_dt") for r in rows) else "")
         + (" Rows `.../keep state` keep Adam's state through a rejection instead of starting it afresh "
            "(`tune.Gradient(restart=False)` of commit fbd362c, not kept: docs/methods.md)."
            if any(r.get("keep_state") for r in rows) else "")
@@ -506,8 +506,6 @@ def main() -> None:
     r.add_argument("--objective", default="log", help="gradient objective of adam/lbfgs (tune.OBJECTIVES)")
     r.add_argument("--window", type=float, default=None,
                    help="adam only: gradient over the first WINDOW s of the training horizon (tune.Gradient.horizon)")
-    r.add_argument("--grad-dt", type=float, default=None, metavar="DT",
-                   help="adam only: gradient at the coarser RK4 step DT s, the cost judged at --dt (tune.Gradient.dt)")
     r.add_argument("--smooth", default=None, metavar="VDOT,CHAT",
                    help="adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
     r.add_argument("--reject", type=float, default=None,

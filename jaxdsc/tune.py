@@ -631,8 +631,7 @@ class Gradient(_JittedStep):
     :func:`make_optimizer`: Adam, global clip, warmup-cosine); ``adjoint``, ``objective``: see
     :func:`batch_value_and_grad`.  The gradient may be taken on a *surrogate* of the training
     problem: ``horizon``, a truncated window (s) over the first ``horizon`` seconds of every loop
-    (cheaper, and fewer kinks), ``dt``, a coarser RK4 step (s) over the whole horizon (fewer
-    steps, the same objective up to the discretisation), and ``smooth_vdot`` / ``smooth_chat``, smoothing widths of the
+    (cheaper, and fewer kinks), and ``smooth_vdot`` / ``smooth_chat``, smoothing widths of the
     backlash reversals and the ĉ projection (:class:`jaxdsc.scenario.SimConfig`).  With a
     surrogate, the cost reported (and used for the best iterate) stays the exact training cost,
     from one extra forward pass per iteration.  ``workers``: the batch's per-sample gradients are
@@ -651,7 +650,6 @@ class Gradient(_JittedStep):
     adjoint: Adjoint | None = None
     objective: str = "mean"
     horizon: float | None = None
-    dt: float | None = None
     smooth_vdot: float = 0.0
     smooth_chat: float = 0.0
     name: str = "adam"
@@ -665,7 +663,7 @@ class Gradient(_JittedStep):
     @property
     def exact(self) -> bool:
         """Whether the gradient is taken on the training problem itself (no surrogate)."""
-        return self.horizon is None and self.dt is None and self.smooth_vdot == 0 and self.smooth_chat == 0
+        return self.horizon is None and self.smooth_vdot == 0 and self.smooth_chat == 0
 
     def _f(self, space: GainSpace) -> Callable:
         return functools.partial(_gradient_iteration, space, self)
@@ -720,15 +718,13 @@ class Gradient(_JittedStep):
         return Step(u, float(j), guard["best_u"], guard, sims, dict(row, rejected=1.0, step_scale=float(scale)))
 
     def surrogate(self, train: Scenario) -> Scenario:
-        """The training batch the gradient is taken on (``horizon``, ``dt``, smoothing), validated."""
+        """The training batch the gradient is taken on (``horizon``, smoothing), validated."""
         if self.exact:
             return train
         t_final = train.config.t_final
         if self.horizon is not None and not 0 < self.horizon <= t_final:
             raise ValueError(f"Gradient.horizon must be in (0, t_final = {t_final}] s (got {self.horizon})")
-        if self.dt is not None and not (isinstance(self.dt, (int, float)) and 0 < self.dt <= t_final):
-            raise ValueError(f"Gradient.dt must be in (0, t_final = {t_final}] s (got {self.dt!r})")
-        short = train.with_config(t_final=float(self.horizon or t_final), dt=float(self.dt or train.config.dt),
+        short = train.with_config(t_final=float(self.horizon or t_final),
                                   transient=None if self.horizon is not None else train.config.transient,
                                   smooth_vdot=float(self.smooth_vdot), smooth_chat=float(self.smooth_chat))
         scenario_validate_config(short.config)

@@ -9,7 +9,6 @@ import pickle
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 import jaxdsc
@@ -188,30 +187,6 @@ def test_gradient_reject_goes_back_to_the_best_iterate_and_halves_the_step():
     assert [hs[1]["sims"] - hs[0]["sims"], hs[2]["sims"] - hs[1]["sims"]] == [2, 3]
     with pytest.raises(ValueError, match="reject"):
         tune.Gradient(reject=0.5)
-
-
-def test_gradient_at_a_coarser_step_reports_the_exact_cost():
-    """Gradient(dt=...): the gradient is that of the training problem at a coarser RK4 step over the
-    whole horizon (a surrogate with half the steps here); the cost reported, and judged, is the
-    training problem's at its own step.  A step the horizon or the record grid refuses is refused
-    before anything is traced."""
-    sc = scenario.as_float(jaxdsc.presets.yue2017(t_final=0.1, dt=5e-4, record_dt=0.01))
-    train = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(2), 0)
-    w = scenario.as_float(tune.CostWeights(peak=0.0))
-    space = tune.GainSpace(names=("lam",))
-    u0 = tune.start_point(space, sc)
-    m = tune.Gradient(opt=optax.sgd(0.0), adjoint=jaxdsc.Forward(), dt=1e-3)  # lr 0: u stays at the start
-    assert not m.exact and m.surrogate(train).config.steps == train.config.steps // 2
-    row = tune.optimize(space, train, w, 1, m, tune.init(space, sc, m), patience=100).history[0]
-    fine = float(tune.batch_cost(space)(u0, space.explicit(train), w)[0])
-    coarse = space.explicit(train.with_config(dt=1e-3))
-    j, g, _ = tune.batch_value_and_grad(space, jaxdsc.Forward())(u0, coarse, w)
-    assert row["cost"] == pytest.approx(fine, rel=1e-6)
-    assert row["surrogate_cost"] == pytest.approx(float(j), rel=1e-6) and abs(float(j) / fine - 1) > 1e-6
-    assert row["grad_norm"] == pytest.approx(float(optax.tree.norm(g)), rel=1e-5)
-    for bad, match in ((0.0, "Gradient.dt"), (1.0, "Gradient.dt"), (3e-3, "multiple of dt")):
-        with pytest.raises(ValueError, match=match):
-            tune.Gradient(dt=bad).surrogate(train)
 
 
 def test_switch_runs_the_first_method_then_the_second_from_its_best():

@@ -269,6 +269,73 @@ def cmd_rescore(args: argparse.Namespace) -> None:
               flush=True)
 
 
+def pair_cost_ratio(rung: str, batch: int, horizon: float, dt: float, smooth: list[float], rounds: int = 5) -> float:
+    """Measured: (the smoothed gradient + the exact forward cost of 2 × ``batch`` loops) ÷ (of ``batch``
+    loops), one Adam iteration of two chains in one batch against one chain; median of ``rounds``."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxdsc import montecarlo, presets, scenario, tune
+
+    space = tune.GainSpace.ladder(rung)
+    sc = scenario.as_float(presets.yue2017(dt=dt, t_final=horizon))
+    w = tune.CostWeights()
+    calls = []
+    for b in (batch, 2 * batch):
+        train = space.explicit(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(b), 0))
+        surrogate = train.with_config(smooth_vdot=smooth[0], smooth_chat=smooth[1])
+        u = tune.start_point(space, jax.tree.map(lambda x: x[0], train))
+        g = jax.jit(tune.batch_value_and_grad(space, objective="log")).lower(u, surrogate, w).compile()
+        f = jax.jit(tune.batch_cost(space)).lower(u, train, w).compile()
+        calls.append(lambda g=g, f=f, u=u, s=surrogate, t=train: (g(u, s, w), f(u, t, w)))
+        jax.block_until_ready(calls[-1]())
+    times: list[list[float]] = [[], []]
+    for _ in range(rounds):
+        for i, c in enumerate(calls):
+            t0 = time.perf_counter()
+            jax.block_until_ready(c())
+            times[i].append(time.perf_counter() - t0)
+    return float(np.median(times[1]) / np.median(times[0]))
+
+
+def cmd_pair(args: argparse.Namespace) -> None:
+    """Two Adam chains in one batch, emulated from two stored runs that share their CMA-ES phase (the
+    same draw and switch; e.g. two learning rates): at each Adam iteration the pair's best is the better
+    of the two chains', and the iteration costs ``ratio`` × the longer of the two runs' iterations (a
+    batch computes both gradients even when one chain rejects).  Prints S for each chain alone and for
+    the pair, against the CMA-ES rows of the same file."""
+    rows = load()
+    keys = args.chain
+    if len(keys) != 2:
+        raise SystemExit("give --chain twice")
+    chains = [{r["draw"]: r for r in rows if label(r) == k and r["hyper"] == float(h)}
+              for k, h in (c.rsplit("@", 1) for c in keys)]
+    cma = [r for r in rows if r["method"] == "cmaes" and r["rung"] == next(iter(chains[0].values()))["rung"]]
+    ratio = args.ratio
+    if ratio is None:
+        r0 = next(iter(chains[0].values()))
+        ratio = pair_cost_ratio(r0["rung"], r0["batch"], r0["horizon"], r0["dt"], r0.get("smooth") or [0.0, 0.0])
+    pairs = []
+    for d in sorted(set(chains[0]) & set(chains[1])):
+        a, b = chains[0][d], chains[1][d]
+        sw = a["switch"]
+        if a["cost_trace"][:sw] != b["cost_trace"][:sw]:
+            raise SystemExit(f"draw {d}: the two runs' CMA-ES phases differ")
+        ta, tb = [p[0] for p in a["curve"]], [p[0] for p in b["curve"]]
+        t, best = ta[sw - 1], min(a["cost_trace"][:sw])
+        curve = [[ta[i], min(a["cost_trace"][: i + 1])] for i in range(sw)]
+        for i in range(sw, min(len(ta), len(tb))):
+            t += ratio * max(ta[i] - ta[i - 1], tb[i] - tb[i - 1])
+            best = min(best, a["cost_trace"][i], b["cost_trace"][i])
+            curve.append([t, best])
+        pairs.append(dict(a, curve=[c for c in curve if c[0] <= a["budget"]]))
+    print(f"pair iteration ÷ one chain's: {ratio:.3f}")
+    for name, rs in ((keys[0], list(chains[0].values())), (keys[1], list(chains[1].values())), ("pair", pairs)):
+        s, target = speedup(rs, cma)
+        print(f"{name}: S = {s:.2f} (target {target:.3g}), final median {np.median([final(r) for r in rs]):.4g}, "
+              f"per draw {[round(final(r), 4) for r in sorted(rs, key=lambda r: r['draw'])]}")
+
+
 # ----------------------------------------------------------------------------------------------
 # report
 # ----------------------------------------------------------------------------------------------
@@ -519,6 +586,10 @@ def main() -> None:
     rp = sub.add_parser("report")
     rp.add_argument("--machine", default=None, help="the header's machine line, when the runs were made elsewhere")
     sub.add_parser("reeval", help="score the stored designs again with today's evaluation cost")
+    pp = sub.add_parser("pair", help="two Adam chains in one batch, emulated from two stored runs")
+    pp.add_argument("--chain", action="append", required=True, metavar="LABEL@H",
+                    help="a run's row label and hyper-parameter (twice)")
+    pp.add_argument("--ratio", type=float, default=None, help="pair iteration ÷ one chain's (default: measured)")
     rs = sub.add_parser("rescore", help="score the stored designs on their training plants at another step")
     rs.add_argument("--dt", type=float, default=5e-4)
     args = ap.parse_args()
@@ -531,6 +602,8 @@ def main() -> None:
         cmd_reeval(args)
     elif args.cmd == "rescore":
         cmd_rescore(args)
+    elif args.cmd == "pair":
+        cmd_pair(args)
     else:
         cmd_report(args)
 

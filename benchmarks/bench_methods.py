@@ -16,6 +16,9 @@ Each run is its own process pinned to one core (``taskset -c``), ``--jobs`` of t
 rows go to ``benchmarks/methods_runs.jsonl`` as they finish, and a rerun skips the runs already
 there (resumable).  ``report`` renders RESULTS.md's "methods" section and the figure
 ``docs/figures/methods.png`` (best training cost vs wall time, median and IQR over draws).
+``rescore --dt DT`` scores the stored designs on their training plants at another step; ``pair``
+replays two stored runs as two Adam chains sharing one batch (an emulation, with the batch's cost
+measured).
 
     python benchmarks/bench_methods.py run --rungs d10,d125 --methods adam,cmaes --grid \\
         "adam:0.03,0.1,0.3;cmaes:0.2,0.5,1.0" --draws 0 --budget 60
@@ -269,7 +272,8 @@ def cmd_rescore(args: argparse.Namespace) -> None:
               flush=True)
 
 
-def pair_cost_ratio(rung: str, batch: int, horizon: float, dt: float, smooth: list[float], rounds: int = 5) -> float:
+def pair_cost_ratio(rung: str, batch: int, horizon: float, dt: float, smooth: list[float], objective: str,
+                    rounds: int = 5) -> float:
     """Measured: (the smoothed gradient + the exact forward cost of 2 × ``batch`` loops) ÷ (of ``batch``
     loops), one Adam iteration of two chains in one batch against one chain; median of ``rounds``."""
     import jax
@@ -285,7 +289,7 @@ def pair_cost_ratio(rung: str, batch: int, horizon: float, dt: float, smooth: li
         train = space.explicit(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(b), 0))
         surrogate = train.with_config(smooth_vdot=smooth[0], smooth_chat=smooth[1])
         u = tune.start_point(space, jax.tree.map(lambda x: x[0], train))
-        g = jax.jit(tune.batch_value_and_grad(space, objective="log")).lower(u, surrogate, w).compile()
+        g = jax.jit(tune.batch_value_and_grad(space, objective=objective)).lower(u, surrogate, w).compile()
         f = jax.jit(tune.batch_cost(space)).lower(u, train, w).compile()
         calls.append(lambda g=g, f=f, u=u, s=surrogate, t=train: (g(u, s, w), f(u, t, w)))
         jax.block_until_ready(calls[-1]())
@@ -310,11 +314,14 @@ def cmd_pair(args: argparse.Namespace) -> None:
         raise SystemExit("give --chain twice")
     chains = [{r["draw"]: r for r in rows if label(r) == k and r["hyper"] == float(h)}
               for k, h in (c.rsplit("@", 1) for c in keys)]
-    cma = [r for r in rows if r["method"] == "cmaes" and r["rung"] == next(iter(chains[0].values()))["rung"]]
+    if not chains[0] or not chains[1]:
+        raise SystemExit("no stored runs with one of those labels and hyper-parameters")
+    r0 = next(iter(chains[0].values()))
+    cma = [r for r in rows if r["method"] == "cmaes" and (r["rung"], r["budget"]) == (r0["rung"], r0["budget"])]
     ratio = args.ratio
     if ratio is None:
-        r0 = next(iter(chains[0].values()))
-        ratio = pair_cost_ratio(r0["rung"], r0["batch"], r0["horizon"], r0["dt"], r0.get("smooth") or [0.0, 0.0])
+        ratio = pair_cost_ratio(r0["rung"], r0["batch"], r0["horizon"], r0["dt"], r0.get("smooth") or [0.0, 0.0],
+                                r0["objective"])
     pairs = []
     for d in sorted(set(chains[0]) & set(chains[1])):
         a, b = chains[0][d], chains[1][d]

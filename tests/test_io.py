@@ -36,19 +36,24 @@ def test_a_refused_run_leaves_no_folder(tmp_path: Path) -> None:
 def test_sigint_during_an_atomic_write_is_raised_after_the_file_lands(tmp_path: Path, monkeypatch) -> None:
     """A SIGINT inside ``np.savez``'s zip stream used to surface as numpy's ``ValueError: Can't close the ZIP
     file ...`` (the CLI then exited 2, not 130): the write finishes, then the ``KeyboardInterrupt`` comes."""
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    real = np.savez
+    # Python's own Ctrl-C handler, as an interactive run has it (a process started in the background
+    # inherits SIGINT ignored, and then Python installs none)
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        real = np.savez
 
-    def savez_hit_by_ctrl_c(f, **arrays):  # the signal arrives in the middle of the zip stream
-        os.kill(os.getpid(), signal.SIGINT)
-        real(f, **arrays)
+        def savez_hit_by_ctrl_c(f, **arrays):  # the signal arrives in the middle of the zip stream
+            os.kill(os.getpid(), signal.SIGINT)
+            real(f, **arrays)
 
-    monkeypatch.setattr(np, "savez", savez_hit_by_ctrl_c)
-    path = tmp_path / "checkpoint.npz"
-    with pytest.raises(KeyboardInterrupt) as e:
-        atomic_savez(path, {"a": np.arange(1000)})
-    assert e.value.__context__ is None  # a plain interrupt, not one hidden in a library's error
-    with np.load(path) as z:
-        assert (z["a"] == np.arange(1000)).all()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.npz"]  # no temporary left
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is back
+        monkeypatch.setattr(np, "savez", savez_hit_by_ctrl_c)
+        path = tmp_path / "checkpoint.npz"
+        with pytest.raises(KeyboardInterrupt) as e:
+            atomic_savez(path, {"a": np.arange(1000)})
+        assert e.value.__context__ is None  # a plain interrupt, not one hidden in a library's error
+        with np.load(path) as z:
+            assert (z["a"] == np.arange(1000)).all()
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.npz"]  # no temporary left
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is back
+    finally:
+        signal.signal(signal.SIGINT, inherited)

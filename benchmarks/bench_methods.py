@@ -138,7 +138,7 @@ def run_one(spec: dict) -> dict:
         kw["reject"] = spec["reject"]
     if spec["method"] == "cmaes+lbfgs":  # a benchmark-only variant (measured, not kept in the library)
         after = kw.pop("after")
-        method = tune.Switch(tune.CMAES(sigma0=0.5, seed=kw.pop("seed")), tune.LBFGS(**kw), after)
+        method = tune.Switch(tune.CMAES(seed=kw.pop("seed")), tune.LBFGS(**kw), after)
     else:
         method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
@@ -307,27 +307,30 @@ def cmd_pair(args: argparse.Namespace) -> None:
     same draw and switch; e.g. two learning rates): at each Adam iteration the pair's best is the better
     of the two chains', and the iteration costs ``ratio`` × the longer of the two runs' iterations (a
     batch computes both gradients even when one chain rejects).  Prints S for each chain alone and for
-    the pair, against the CMA-ES rows of the same file."""
-    rows = load()
+    the pair, against the CMA-ES rows of the same rung and budget (the ratio is measured on ``--core``,
+    as ``run`` measures)."""
     keys = args.chain
-    if len(keys) != 2:
-        raise SystemExit("give --chain twice")
+    if len(keys) != 2 or any("@" not in k for k in keys):
+        raise SystemExit("give --chain LABEL@H twice")
+    rows = [r for r in load() if r["rung"] == args.rung and r["budget"] == args.budget]
     chains = [{r["draw"]: r for r in rows if label(r) == k and r["hyper"] == float(h)}
               for k, h in (c.rsplit("@", 1) for c in keys)]
     if not chains[0] or not chains[1]:
-        raise SystemExit("no stored runs with one of those labels and hyper-parameters")
+        raise SystemExit(f"no stored {args.rung} runs of {args.budget:g} s with one of those labels and hyper-parameters")
     r0 = next(iter(chains[0].values()))
-    cma = [r for r in rows if r["method"] == "cmaes" and (r["rung"], r["budget"]) == (r0["rung"], r0["budget"])]
+    cma = [r for r in rows if r["method"] == "cmaes"]
     ratio = args.ratio
     if ratio is None:
+        os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+        os.sched_setaffinity(0, {args.core})
         ratio = pair_cost_ratio(r0["rung"], r0["batch"], r0["horizon"], r0["dt"], r0.get("smooth") or [0.0, 0.0],
                                 r0["objective"])
     pairs = []
     for d in sorted(set(chains[0]) & set(chains[1])):
         a, b = chains[0][d], chains[1][d]
-        sw = a["switch"]
-        if a["cost_trace"][:sw] != b["cost_trace"][:sw]:
-            raise SystemExit(f"draw {d}: the two runs' CMA-ES phases differ")
+        sw = a.get("switch")
+        if not sw or b.get("switch") != sw or a["cost_trace"][:sw] != b["cost_trace"][:sw]:
+            raise SystemExit(f"draw {d}: the two runs do not share their CMA-ES phase")
         ta, tb = [p[0] for p in a["curve"]], [p[0] for p in b["curve"]]
         t, best = ta[sw - 1], min(a["cost_trace"][:sw])
         curve = [[ta[i], min(a["cost_trace"][: i + 1])] for i in range(sw)]
@@ -577,7 +580,8 @@ def main() -> None:
     r.add_argument("--horizon", type=float, default=5.0)
     r.add_argument("--dt", type=float, default=5e-4)
     r.add_argument("--heldout-n", type=int, default=64)
-    r.add_argument("--objective", default="log", help="gradient objective of adam/lbfgs (tune.OBJECTIVES)")
+    r.add_argument("--objective", default="log",
+                   help="gradient objective of adam/lbfgs/cmaes+adam/cmaes+lbfgs (tune.OBJECTIVES)")
     r.add_argument("--window", type=float, default=None,
                    help="adam only: gradient over the first WINDOW s of the training horizon (tune.Gradient.horizon)")
     r.add_argument("--smooth", default=None, metavar="VDOT,CHAT",
@@ -585,7 +589,8 @@ def main() -> None:
     r.add_argument("--reject", type=float, default=None,
                    help="adam only: the excursion safeguard's factor (tune.Gradient.reject)")
     r.add_argument("--switch", type=int, default=20,
-                   help="cmaes+adam: CMA-ES generations before Adam starts from its best design (tune.Switch)")
+                   help="cmaes+adam, cmaes+lbfgs: CMA-ES generations before the gradient method starts from its best "
+                        "design (tune.Switch)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--cores", default="0,1")
     j = sub.add_parser("job")
@@ -596,7 +601,10 @@ def main() -> None:
     pp = sub.add_parser("pair", help="two Adam chains in one batch, emulated from two stored runs")
     pp.add_argument("--chain", action="append", required=True, metavar="LABEL@H",
                     help="a run's row label and hyper-parameter (twice)")
+    pp.add_argument("--rung", default="d45")
+    pp.add_argument("--budget", type=float, default=120.0)
     pp.add_argument("--ratio", type=float, default=None, help="pair iteration ÷ one chain's (default: measured)")
+    pp.add_argument("--core", type=int, default=0, help="the core the ratio is measured on")
     rs = sub.add_parser("rescore", help="score the stored designs on their training plants at another step")
     rs.add_argument("--dt", type=float, default=5e-4)
     args = ap.parse_args()

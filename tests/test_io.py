@@ -55,5 +55,5 @@ def test_sigint_during_an_atomic_write_is_raised_after_the_file_lands(tmp_path: 
             assert (z["a"] == np.arange(1000)).all()
         assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.npz"]  # no temporary left
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is back
-    finally:
-        signal.signal(signal.SIGINT, inherited)
+    finally:  # (None: a handler not installed from Python, which cannot be put back; the default then)
+        signal.signal(signal.SIGINT, signal.SIG_DFL if inherited is None else inherited)

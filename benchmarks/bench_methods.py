@@ -49,6 +49,8 @@ HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale"
 LADDER_D = {"d10": 10, "d17": 17, "d45": 45, "d125": 125}  # d of each rung on yue2017
 CUTS = (60.0, 120.0, 300.0)  # earlier budgets the S table also reads off a longer run
 GRADIENT = ("adam", "lbfgs", "cmaes+adam", "cmaes+lbfgs")  # the methods that take gradient steps (objective, S's numerator)
+ADAM = ("adam", "cmaes+adam")  # the methods that take --window, --smooth and --reject (tune.Gradient's options)
+SWITCHED = ("cmaes+adam", "cmaes+lbfgs")  # CMA-ES for --switch generations, then the gradient method (tune.Switch)
 DEFAULT_HYPER = {"adam": 0.1, "lbfgs": 1.0, "cmaes": 0.5, "random": 0.5, "cmaes+adam": 1.0, "cmaes+lbfgs": 1.0}
 
 
@@ -83,13 +85,20 @@ def done_keys(path: Path | None = None) -> set[str]:
 # ----------------------------------------------------------------------------------------------
 
 
-def heldout_metrics(space, u, sc, n: int, seed: int, paper_rms: np.ndarray | None) -> dict:  # noqa: ANN001
+def plants(sc, n: int, seed: int):  # noqa: ANN001, ANN201
+    """``n`` perturbed copies of ``sc`` (the default uncertainty) drawn with ``seed``: a training draw or a held-out sample."""
     import jax.numpy as jnp
 
-    from jaxdsc import montecarlo, tune
+    from jaxdsc import montecarlo
+
+    return montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(n), seed)
+
+
+def heldout_metrics(space, u, sc, n: int, seed: int, paper_rms: np.ndarray | None) -> dict:  # noqa: ANN001
+    from jaxdsc import tune
 
     w = tune.CostWeights()
-    batch = space.explicit(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(n), seed))
+    batch = space.explicit(plants(sc, n, seed))
     _, aux = tune.batch_cost(space, exact=True)(u, batch, w)  # the evaluation cost (exact peak)
     j, rms, vmax = (np.asarray(aux[k], np.float64) for k in ("cost", "rms_z1", "max_v"))
     div = np.asarray(aux["diverged"])
@@ -116,15 +125,13 @@ def paper_rms(ev, n: int, seed: int) -> np.ndarray:  # noqa: ANN001
 
 
 def run_one(spec: dict) -> dict:
-    import jax.numpy as jnp
-
-    from jaxdsc import montecarlo, presets, scenario, tune
+    from jaxdsc import presets, scenario, tune
 
     space = tune.GainSpace.ladder(spec["rung"])
     sc = scenario.as_float(presets.yue2017(dt=spec["dt"], t_final=spec["horizon"]))
-    train = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(spec["batch"]), spec["draw"])
+    train = plants(sc, spec["batch"], spec["draw"])
     kw = {HYPER[spec["method"]]: spec["hyper"]}
-    if spec["method"] in ("cmaes", "random", "cmaes+adam", "cmaes+lbfgs"):
+    if spec["method"] in ("cmaes", "random", *SWITCHED):
         kw["seed"] = spec["draw"]
     if spec.get("switch"):
         kw["after"] = spec["switch"]
@@ -182,10 +189,11 @@ def specs(args: argparse.Namespace) -> list[dict]:
         for h in grid.get(method, [DEFAULT_HYPER[method]]):
             out.append({"rung": rung, "method": method, "hyper": h, "draw": draw, "budget": args.budget,
                         "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "heldout_n": args.heldout_n,
-                        "objective": args.objective, **({"window": args.window} if args.window else {}),
-                        **({"smooth": smooth} if smooth else {}),
-                        **({"reject": args.reject} if args.reject else {}),
-                        **({"switch": args.switch} if method.startswith("cmaes+") else {})})
+                        "objective": args.objective,
+                        **({"window": args.window} if args.window and method in ADAM else {}),
+                        **({"smooth": smooth} if smooth and method in ADAM else {}),
+                        **({"reject": args.reject} if args.reject and method in ADAM else {}),
+                        **({"switch": args.switch} if method in SWITCHED else {})})
     return out
 
 
@@ -259,13 +267,13 @@ def cmd_rescore(args: argparse.Namespace) -> None:
     keeps its cost at the fine one."""
     import jax.numpy as jnp
 
-    from jaxdsc import montecarlo, presets, scenario, tune
+    from jaxdsc import presets, scenario, tune
 
     print(f"| d | method | draw | dt trained | best cost at it | at dt {args.dt:g} | iterations |\n|---|---|---|---|---|---|---|")
     for r in load():
         space = tune.GainSpace.ladder(r["rung"])
         sc = scenario.as_float(presets.yue2017(dt=args.dt, t_final=r["horizon"]))
-        train = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(r["batch"]), r["draw"])
+        train = plants(sc, r["batch"], r["draw"])
         u = {k: jnp.asarray(v, jnp.float32) for k, v in r["best_u"].items()}
         j = float(tune.batch_cost(space)(u, space.explicit(train), tune.CostWeights())[0])
         print(f"| {r['d']} | {label(r)} | {r['draw']} | {r['dt']:g} | {r['best_cost']:.4g} | {j:.4g} | {r['iters']} |",
@@ -277,16 +285,15 @@ def pair_cost_ratio(rung: str, batch: int, horizon: float, dt: float, smooth: li
     """Measured: (the smoothed gradient + the exact forward cost of 2 × ``batch`` loops) ÷ (of ``batch``
     loops), one Adam iteration of two chains in one batch against one chain; median of ``rounds``."""
     import jax
-    import jax.numpy as jnp
 
-    from jaxdsc import montecarlo, presets, scenario, tune
+    from jaxdsc import presets, scenario, tune
 
     space = tune.GainSpace.ladder(rung)
     sc = scenario.as_float(presets.yue2017(dt=dt, t_final=horizon))
     w = tune.CostWeights()
     calls = []
     for b in (batch, 2 * batch):
-        train = space.explicit(montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(b), 0))
+        train = space.explicit(plants(sc, b, 0))
         surrogate = train.with_config(smooth_vdot=smooth[0], smooth_chat=smooth[1])
         u = tune.start_point(space, jax.tree.map(lambda x: x[0], train))
         g = jax.jit(tune.batch_value_and_grad(space, objective=objective)).lower(u, surrogate, w).compile()
@@ -318,7 +325,7 @@ def cmd_pair(args: argparse.Namespace) -> None:
     if not chains[0] or not chains[1]:
         raise SystemExit(f"no stored {args.rung} runs of {args.budget:g} s with one of those labels and hyper-parameters")
     r0 = next(iter(chains[0].values()))
-    cma = [r for r in rows if r["method"] == "cmaes"]
+    cma = next((rs for k, rs in chosen(rows).items() if k[2] == "cmaes"), [])  # as the report picks it
     ratio = args.ratio
     if ratio is None:
         os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
@@ -583,11 +590,11 @@ def main() -> None:
     r.add_argument("--objective", default="log",
                    help="gradient objective of adam/lbfgs/cmaes+adam/cmaes+lbfgs (tune.OBJECTIVES)")
     r.add_argument("--window", type=float, default=None,
-                   help="adam only: gradient over the first WINDOW s of the training horizon (tune.Gradient.horizon)")
+                   help="adam, cmaes+adam only: gradient over the first WINDOW s of the training horizon (tune.Gradient.horizon)")
     r.add_argument("--smooth", default=None, metavar="VDOT,CHAT",
-                   help="adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
+                   help="adam, cmaes+adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
     r.add_argument("--reject", type=float, default=None,
-                   help="adam only: the excursion safeguard's factor (tune.Gradient.reject)")
+                   help="adam, cmaes+adam only: the excursion safeguard's factor (tune.Gradient.reject)")
     r.add_argument("--switch", type=int, default=20,
                    help="cmaes+adam, cmaes+lbfgs: CMA-ES generations before the gradient method starts from its best "
                         "design (tune.Switch)")

@@ -16,7 +16,8 @@ Each run is its own process pinned to one core (``taskset -c``), ``--jobs`` of t
 rows go to ``benchmarks/methods_runs.jsonl`` as they finish, and a rerun skips the runs already
 there (resumable).  ``report`` renders RESULTS.md's "methods" section and the figure
 ``docs/figures/methods.png`` (best training cost vs wall time, median and IQR over draws).
-``rescore --dt DT`` scores the stored designs on their training plants at another step; ``pair``
+``rescore --dt DT`` scores the stored designs on their training plants at another step; ``gap`` scores
+them on a fresh sample at the training horizon beside the 50-s held-out cost; ``pair``
 replays two stored runs as two Adam chains sharing one batch (an emulation, with the batch's cost
 measured).
 
@@ -61,7 +62,8 @@ def key(spec: dict) -> str:
             + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else "")
             + (f"|r{spec['reject']:g}" if spec.get("reject") else "")
             + (f"|g{spec['grad_dt']:g}" if spec.get("grad_dt") else "")
-            + (f"|x{spec['switch']}" if spec.get("switch") else ""))
+            + (f"|x{spec['switch']}" if spec.get("switch") else "")
+            + (f"|m{spec['v_limit']:g}" if spec.get("v_limit") else ""))
 
 
 def use_tag(tag: str | None) -> None:
@@ -148,7 +150,8 @@ def run_one(spec: dict) -> dict:
         method = tune.Switch(tune.CMAES(seed=kw.pop("seed")), tune.LBFGS(**kw), after)
     else:
         method = tune.make_method(spec["method"], **kw)
-    st = tune.optimize(space, train, tune.CostWeights(), iters=10**9, patience=10**9, method=method,
+    w = tune.CostWeights(**({"v_limit": spec["v_limit"]} if spec.get("v_limit") else {}))  # a training margin
+    st = tune.optimize(space, train, w, iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
     row = {"key": key(spec), **spec, "d": space.size(st.u), "iters": st.it, "compile_s": st.compile_s,
            "wall_s": st.wall_s, "sims": st.sims, "best_cost": st.best_cost,
@@ -193,7 +196,8 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         **({"window": args.window} if args.window and method in ADAM else {}),
                         **({"smooth": smooth} if smooth and method in ADAM else {}),
                         **({"reject": args.reject} if args.reject and method in ADAM else {}),
-                        **({"switch": args.switch} if method in SWITCHED else {})})
+                        **({"switch": args.switch} if method in SWITCHED else {}),
+                        **({"v_limit": args.v_limit} if args.v_limit else {})})
     return out
 
 
@@ -353,6 +357,46 @@ def cmd_pair(args: argparse.Namespace) -> None:
               f"per draw {[round(final(r), 4) for r in sorted(rs, key=lambda r: r['draw'])]}")
 
 
+def cmd_gap(args: argparse.Namespace) -> None:
+    """Where the held-out cost differs: the report's chosen runs, each best design scored with the evaluation
+    cost (exact peak) on its own training plants and on a fresh sample (``args.n`` plants of seed
+    ``args.seed``), both at the run's training horizon and step, beside the stored 50-s held-out cost (mean of
+    the two samples).  A design that fits its training plants and not others shows as fresh > train; one that
+    fits the training horizon and not the evaluation's shows as a ranking that changes from "fresh" to "50 s".
+    Medians over draws per method, and their ratio to CMA-ES's (same rung, budget, batch and horizon)."""
+    import jax.numpy as jnp
+
+    from jaxdsc import presets, scenario, tune
+
+    w = tune.CostWeights()
+    print(f"| d | method | plants × s | draw | train | fresh ({args.n} plants) | p99 max\\|v\\| fresh | held-out 50 s |\n"
+          "|---|---|---|---|---|---|---|---|")
+    med = {}
+    for (rung, budget, lab), rs in sorted(chosen(load()).items(), key=_order):
+        if args.rung and rung != args.rung:
+            continue
+        space = tune.GainSpace.ladder(rung)
+        cost = tune.batch_cost(space, exact=True)
+        for r in sorted(rs, key=lambda r: r["draw"]):
+            sc = scenario.as_float(presets.yue2017(dt=r["dt"], t_final=r["horizon"]))
+            u = {k: jnp.asarray(v, jnp.float32) for k, v in r["best_u"].items()}
+            tr = cost(u, space.explicit(plants(sc, r["batch"], r["draw"])), w)[1]
+            fr = cost(u, space.explicit(plants(sc, args.n, args.seed)), w)[1]
+            row = (float(np.mean(tr["cost"])), float(np.mean(fr["cost"])),
+                   float(np.mean([r["heldout"][str(s)]["cost"] for s in HELDOUT_SEEDS])))
+            med.setdefault((rung, budget, r["batch"], r["horizon"], lab), []).append(row)
+            print(f"| {r['d']} | {lab} | {r['batch']} × {r['horizon']:g} | {r['draw']} | {row[0]:.4g} | {row[1]:.4g} "
+                  f"| {np.percentile(np.where(fr['diverged'], np.inf, fr['max_v']), 99):.1f} | {row[2]:.4g} |", flush=True)
+    print("\n| d | budget s | plants × s | method | draws | train | fresh | held-out 50 s | fresh ÷ CMA-ES's "
+          "| 50 s ÷ CMA-ES's |\n|---|---|---|---|---|---|---|---|---|---|")
+    for (rung, budget, b, h, lab), rows in med.items():
+        m = np.median(np.asarray(rows), axis=0)
+        ref = med.get((rung, budget, b, h, "cmaes"))
+        c = np.median(np.asarray(ref), axis=0) if ref else np.full(3, np.nan)
+        print(f"| {LADDER_D.get(rung, rung)} | {budget:g} | {b} × {h:g} | {lab} | {len(rows)} | {fmt(m[0])} | {fmt(m[1])} "
+              f"| {fmt(m[2])} | {fmt(m[1] / c[1])} | {fmt(m[2] / c[2])} |")
+
+
 # ----------------------------------------------------------------------------------------------
 # report
 # ----------------------------------------------------------------------------------------------
@@ -424,10 +468,12 @@ def chosen(rows: list[dict]) -> dict[tuple, list[dict]]:
 
 def speedup(grad: list[dict], cma: list[dict]) -> tuple[float, float]:
     """S = (time CMA-ES needs to reach its own final median cost) ÷ (the gradient's time to reach it),
-    on the median curves over draws; and the target."""
+    on the median curves over draws; and the target.  The median time is the time by which half the runs
+    have reached the target (the lower median: with an even number of runs the plain median of times would
+    average the last run to reach it with the first that never does)."""
     target = float(np.median([final(r) for r in cma]))
-    t_c = float(np.median([time_to(r["curve"], target) for r in cma]))
-    t_g = float(np.median([time_to(r["curve"], target) for r in grad]))
+    t_c = float(np.percentile([time_to(r["curve"], target) for r in cma], 50, method="lower"))
+    t_g = float(np.percentile([time_to(r["curve"], target) for r in grad], 50, method="lower"))
     return (t_c / t_g if np.isfinite(t_g) and t_g > 0 else 0.0), target
 
 
@@ -460,7 +506,10 @@ def cmd_report(args: argparse.Namespace) -> None:
         "max|v|; docs/methods.md"
         + ("" if all(r.get("heldout_cost") == "exact" for r in rows) else
            "; rows not yet re-scored by `bench_methods.py reeval` price the smooth peak")
-        + "). Wall time counts iterations only; compile time is listed apart.",
+        + ")."
+        + "".join(sorted({f" Training cost with M = {r['v_limit']:g} (a margin; held-out at M = 25)."
+                          for r in rows if r.get("v_limit")}))
+        + " Wall time counts iterations only; compile time is listed apart.",
         "Rows `adam/.../smooth VDOT,CHAT` take the gradient on the smoothed training surrogate "
         "(`tune.Gradient(smooth_vdot=VDOT, smooth_chat=CHAT)`, docs/methods.md); their costs are the exact model's, "
         "from one extra forward pass per iteration inside the budget."
@@ -598,6 +647,8 @@ def main() -> None:
     r.add_argument("--switch", type=int, default=20,
                    help="cmaes+adam, cmaes+lbfgs: CMA-ES generations before the gradient method starts from its best "
                         "design (tune.Switch)")
+    r.add_argument("--v-limit", type=float, default=None,
+                   help="M in the training cost (a margin below the held-out's 25; default: 25)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--cores", default="0,1")
     j = sub.add_parser("job")
@@ -614,6 +665,10 @@ def main() -> None:
     pp.add_argument("--core", type=int, default=0, help="the core the ratio is measured on")
     rs = sub.add_parser("rescore", help="score the stored designs on their training plants at another step")
     rs.add_argument("--dt", type=float, default=5e-4)
+    gp = sub.add_parser("gap", help="the chosen designs on a fresh sample at the training horizon, beside the 50-s held-out")
+    gp.add_argument("--rung", default=None, help="only this rung (default: all)")
+    gp.add_argument("--n", type=int, default=64, help="plants in the fresh sample")
+    gp.add_argument("--seed", type=int, default=1000, help="its seed (default: the first held-out sample's plants)")
     args = ap.parse_args()
     use_tag(args.tag)
     if args.cmd == "run":
@@ -626,6 +681,8 @@ def main() -> None:
         cmd_rescore(args)
     elif args.cmd == "pair":
         cmd_pair(args)
+    elif args.cmd == "gap":
+        cmd_gap(args)
     else:
         cmd_report(args)
 

@@ -96,6 +96,25 @@ def plants(sc, n: int, seed: int):  # noqa: ANN001, ANN201
     return montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(n), seed)
 
 
+def training_weights(spec: dict):  # noqa: ANN201
+    """The training cost's weights of a run: the defaults, with M = ``v_limit`` when the run has a margin."""
+    from jaxdsc import tune
+
+    return tune.CostWeights(**({"v_limit": spec["v_limit"]} if spec.get("v_limit") else {}))
+
+
+def best_design(r: dict) -> dict:
+    """A stored run's best design as the tuner's arrays."""
+    import jax.numpy as jnp
+
+    return {k: jnp.asarray(v, jnp.float32) for k, v in r["best_u"].items()}
+
+
+def one_thread_flags() -> str:
+    """XLA_FLAGS for a timed process pinned to one core (the caller's flags kept)."""
+    return os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+
+
 def heldout_metrics(space, u, sc, n: int, seed: int, paper_rms: np.ndarray | None) -> dict:  # noqa: ANN001
     from jaxdsc import tune
 
@@ -150,8 +169,7 @@ def run_one(spec: dict) -> dict:
         method = tune.Switch(tune.CMAES(seed=kw.pop("seed")), tune.LBFGS(**kw), after)
     else:
         method = tune.make_method(spec["method"], **kw)
-    w = tune.CostWeights(**({"v_limit": spec["v_limit"]} if spec.get("v_limit") else {}))  # a training margin
-    st = tune.optimize(space, train, w, iters=10**9, patience=10**9, method=method,
+    st = tune.optimize(space, train, training_weights(spec), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
     row = {"key": key(spec), **spec, "d": space.size(st.u), "iters": st.it, "compile_s": st.compile_s,
            "wall_s": st.wall_s, "sims": st.sims, "best_cost": st.best_cost,
@@ -206,7 +224,7 @@ def cmd_run(args: argparse.Namespace) -> None:
     print(f"{len(todo)} run(s) to do", flush=True)
     cores = [int(c) for c in args.cores.split(",")][: args.jobs]
     running: dict[int, tuple[subprocess.Popen, dict]] = {}
-    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false")
+    env = dict(os.environ, XLA_FLAGS=one_thread_flags())
     while todo or running:
         for core in cores:
             if core not in running and todo:
@@ -240,7 +258,6 @@ def cmd_reeval(args: argparse.Namespace) -> None:
     """Score every stored run's best design again on the same held-out samples with today's evaluation
     cost (the exact peak; rows written before it priced the smooth one), keeping the earlier figures under
     "heldout_smooth".  The file is rewritten atomically after each row, so an interrupted pass resumes."""
-    import jax.numpy as jnp
 
     from jaxdsc import presets, scenario, tune
     from jaxdsc._io import atomic_write_text
@@ -255,7 +272,7 @@ def cmd_reeval(args: argparse.Namespace) -> None:
         if r.get("heldout_cost") == "exact":
             continue
         space = tune.GainSpace.ladder(r["rung"])
-        u = {k: jnp.asarray(v, jnp.float32) for k, v in r["best_u"].items()}
+        u = best_design(r)
         t0 = time.perf_counter()
         new = {str(seed): heldout_metrics(space, u, ev, r["heldout_n"], seed, paper_rms(ev, r["heldout_n"], seed))[0]
                for seed in HELDOUT_SEEDS}
@@ -269,7 +286,6 @@ def cmd_rescore(args: argparse.Namespace) -> None:
     """Print each stored run's best design scored on its own training plants at another RK4 step
     ``args.dt`` (the training objective, as the curves show it): whether a design tuned at a coarse step
     keeps its cost at the fine one."""
-    import jax.numpy as jnp
 
     from jaxdsc import presets, scenario, tune
 
@@ -278,8 +294,7 @@ def cmd_rescore(args: argparse.Namespace) -> None:
         space = tune.GainSpace.ladder(r["rung"])
         sc = scenario.as_float(presets.yue2017(dt=args.dt, t_final=r["horizon"]))
         train = plants(sc, r["batch"], r["draw"])
-        u = {k: jnp.asarray(v, jnp.float32) for k, v in r["best_u"].items()}
-        j = float(tune.batch_cost(space)(u, space.explicit(train), tune.CostWeights())[0])
+        j = float(tune.batch_cost(space)(best_design(r), space.explicit(train), training_weights(r))[0])
         print(f"| {r['d']} | {label(r)} | {r['draw']} | {r['dt']:g} | {r['best_cost']:.4g} | {j:.4g} | {r['iters']} |",
               flush=True)
 
@@ -332,7 +347,7 @@ def cmd_pair(args: argparse.Namespace) -> None:
     cma = next((rs for k, rs in chosen(rows).items() if k[2] == "cmaes"), [])  # as the report picks it
     ratio = args.ratio
     if ratio is None:
-        os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+        os.environ["XLA_FLAGS"] = one_thread_flags()
         os.sched_setaffinity(0, {args.core})
         ratio = pair_cost_ratio(r0["rung"], r0["batch"], r0["horizon"], r0["dt"], r0.get("smooth") or [0.0, 0.0],
                                 r0["objective"])
@@ -364,7 +379,6 @@ def cmd_gap(args: argparse.Namespace) -> None:
     the two samples).  A design that fits its training plants and not others shows as fresh > train; one that
     fits the training horizon and not the evaluation's shows as a ranking that changes from "fresh" to "50 s".
     Medians over draws per method, and their ratio to CMA-ES's (same rung, budget, batch and horizon)."""
-    import jax.numpy as jnp
 
     from jaxdsc import presets, scenario, tune
 
@@ -379,7 +393,7 @@ def cmd_gap(args: argparse.Namespace) -> None:
         cost = tune.batch_cost(space, exact=True)
         for r in sorted(rs, key=lambda r: r["draw"]):
             sc = scenario.as_float(presets.yue2017(dt=r["dt"], t_final=r["horizon"]))
-            u = {k: jnp.asarray(v, jnp.float32) for k, v in r["best_u"].items()}
+            u = best_design(r)
             tr = cost(u, space.explicit(plants(sc, r["batch"], r["draw"])), w)[1]
             fr = cost(u, space.explicit(plants(sc, args.n, args.seed)), w)[1]
             row = (float(np.mean(tr["cost"])), float(np.mean(fr["cost"])),

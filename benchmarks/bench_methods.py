@@ -63,7 +63,9 @@ def key(spec: dict) -> str:
             + (f"|r{spec['reject']:g}" if spec.get("reject") else "")
             + (f"|g{spec['grad_dt']:g}" if spec.get("grad_dt") else "")
             + (f"|x{spec['switch']}" if spec.get("switch") else "")
-            + (f"|m{spec['v_limit']:g}" if spec.get("v_limit") else ""))
+            + (f"|m{spec['v_limit']:g}" if spec.get("v_limit") else "")
+            + (f"|f{spec['first_batch']}" if spec.get("first_batch") else "")
+            + ("|c" if spec.get("corners") else ""))
 
 
 def use_tag(tag: str | None) -> None:
@@ -87,13 +89,16 @@ def done_keys(path: Path | None = None) -> set[str]:
 # ----------------------------------------------------------------------------------------------
 
 
-def plants(sc, n: int, seed: int):  # noqa: ANN001, ANN201
-    """``n`` perturbed copies of ``sc`` (the default uncertainty) drawn with ``seed``: a training draw or a held-out sample."""
+def plants(sc, n: int, seed: int, corners: bool = False):  # noqa: ANN001, ANN201
+    """``n`` perturbed copies of ``sc`` (the default uncertainty) drawn with ``seed``: a training draw or a held-out
+    sample; ``corners``: the first four at the corners of the initial state's box (montecarlo.with_corners)."""
     import jax.numpy as jnp
 
     from jaxdsc import montecarlo
 
-    return montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(n), seed)
+    unc = montecarlo.default_uncertainty()
+    batch = montecarlo.sample(sc, unc, jnp.arange(n), seed)
+    return montecarlo.with_corners(batch, sc, unc) if corners else batch
 
 
 def training_weights(spec: dict):  # noqa: ANN201
@@ -150,12 +155,14 @@ def run_one(spec: dict) -> dict:
 
     space = tune.GainSpace.ladder(spec["rung"])
     sc = scenario.as_float(presets.yue2017(dt=spec["dt"], t_final=spec["horizon"]))
-    train = plants(sc, spec["batch"], spec["draw"])
+    train = plants(sc, spec["batch"], spec["draw"], spec.get("corners", False))
     kw = {HYPER[spec["method"]]: spec["hyper"]}
     if spec["method"] in ("cmaes", "random", *SWITCHED):
         kw["seed"] = spec["draw"]
     if spec.get("switch"):
         kw["after"] = spec["switch"]
+    if spec.get("first_batch"):
+        kw["first_batch"] = spec["first_batch"]
     if spec["method"] in GRADIENT:
         kw["objective"] = spec["objective"]
     if spec.get("window"):
@@ -165,15 +172,16 @@ def run_one(spec: dict) -> dict:
     if spec.get("reject"):
         kw["reject"] = spec["reject"]
     if spec["method"] == "cmaes+lbfgs":  # a benchmark-only variant (measured, not kept in the library)
-        after = kw.pop("after")
-        method = tune.Switch(tune.CMAES(seed=kw.pop("seed")), tune.LBFGS(**kw), after)
+        after, first_batch = kw.pop("after"), kw.pop("first_batch", None)
+        method = tune.Switch(tune.CMAES(seed=kw.pop("seed")), tune.LBFGS(**kw), after, first_batch)
     else:
         method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, training_weights(spec), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
     row = {"key": key(spec), **spec, "d": space.size(st.u), "iters": st.it, "compile_s": st.compile_s,
            "wall_s": st.wall_s, "sims": st.sims, "best_cost": st.best_cost,
-           "curve": [[round(r["wall_s"], 3), r["best_cost"]] for r in st.history],
+           # with first_batch the costs before the switch are over the first plants only: the curve starts at it
+           "curve": [[round(r["wall_s"], 3), r["best_cost"]] for r in st.history[spec.get("first_batch") and spec["switch"]:]],
            "cost_trace": [r["cost"] for r in st.history]}
     # held-out: two independent samples at the default step over the full horizon
     ev = scenario.as_float(presets.yue2017())
@@ -215,7 +223,9 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         **({"smooth": smooth} if smooth and method in ADAM else {}),
                         **({"reject": args.reject} if args.reject and method in ADAM else {}),
                         **({"switch": args.switch} if method in SWITCHED else {}),
-                        **({"v_limit": args.v_limit} if args.v_limit else {})})
+                        **({"v_limit": args.v_limit} if args.v_limit else {}),
+                        **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
+                        **({"corners": True} if args.corners else {})})
     return out
 
 
@@ -293,7 +303,7 @@ def cmd_rescore(args: argparse.Namespace) -> None:
     for r in load():
         space = tune.GainSpace.ladder(r["rung"])
         sc = scenario.as_float(presets.yue2017(dt=args.dt, t_final=r["horizon"]))
-        train = plants(sc, r["batch"], r["draw"])
+        train = plants(sc, r["batch"], r["draw"], r.get("corners", False))
         j = float(tune.batch_cost(space)(best_design(r), space.explicit(train), training_weights(r))[0])
         print(f"| {r['d']} | {label(r)} | {r['draw']} | {r['dt']:g} | {r['best_cost']:.4g} | {j:.4g} | {r['iters']} |",
               flush=True)
@@ -394,7 +404,7 @@ def cmd_gap(args: argparse.Namespace) -> None:
         for r in sorted(rs, key=lambda r: r["draw"]):
             sc = scenario.as_float(presets.yue2017(dt=r["dt"], t_final=r["horizon"]))
             u = best_design(r)
-            tr = cost(u, space.explicit(plants(sc, r["batch"], r["draw"])), w)[1]
+            tr = cost(u, space.explicit(plants(sc, r["batch"], r["draw"], r.get("corners", False))), w)[1]
             fr = cost(u, space.explicit(plants(sc, args.n, args.seed)), w)[1]
             row = (float(np.mean(tr["cost"])), float(np.mean(fr["cost"])),
                    float(np.mean([r["heldout"][str(s)]["cost"] for s in HELDOUT_SEEDS])))
@@ -453,6 +463,7 @@ def label(r: dict) -> str:
             + (f"/gradient dt {r['grad_dt']:g} s" if r.get("grad_dt") else "")
             + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else "")
             + (f"/reject {r['reject']:g}" if r.get("reject") else "")
+            + (f"/CMA-ES on {r['first_batch']} plants" if r.get("first_batch") else "")
             + ("/keep state" if r.get("keep_state") else "")
             + (f"/line search {','.join(f'{c:g}' for c in r['line_search'])}" if r.get("line_search") else ""))
 
@@ -523,6 +534,11 @@ def cmd_report(args: argparse.Namespace) -> None:
         + ")."
         + "".join(sorted({f" Training cost with M = {r['v_limit']:g} (a margin; held-out at M = 25)."
                           for r in rows if r.get("v_limit")}))
+        + (" The first 4 training plants start at the corners of the initial state's box (`montecarlo.with_corners`)."
+           if any(r.get("corners") for r in rows) else "")
+        + (" Rows `.../CMA-ES on N plants` run their CMA-ES generations on the draw's first N plants "
+           "(`tune.Switch(first_batch=N)`); their curves start at the switch, on the whole batch."
+           if any(r.get("first_batch") for r in rows) else "")
         + " Wall time counts iterations only; compile time is listed apart.",
         "Rows `adam/.../smooth VDOT,CHAT` take the gradient on the smoothed training surrogate "
         "(`tune.Gradient(smooth_vdot=VDOT, smooth_chat=CHAT)`, docs/methods.md); their costs are the exact model's, "
@@ -663,6 +679,10 @@ def main() -> None:
                         "design (tune.Switch)")
     r.add_argument("--v-limit", type=float, default=None,
                    help="M in the training cost (a margin below the held-out's 25; default: 25)")
+    r.add_argument("--first-batch", type=int, default=None,
+                   help="cmaes+adam, cmaes+lbfgs: CMA-ES on the first N training plants only (tune.Switch.first_batch)")
+    r.add_argument("--corners", action="store_true",
+                   help="the first 4 training plants at the corners of the initial state's box (montecarlo.with_corners)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--cores", default="0,1")
     j = sub.add_parser("job")

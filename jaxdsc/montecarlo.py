@@ -376,6 +376,42 @@ def sample(
     return (batch, vals) if return_params else batch
 
 
+def corners(sc: Scenario, unc: Uncertainty, path: str = "x0") -> np.ndarray:
+    """The 2**k corners of ``path``'s uncertainty box around ``sc`` (``path`` an array leaf of k
+    elements, k <= 10): every element at either end of its draw's support
+    (:meth:`Dist.support`), combined with ``sc``'s nominal value by the Dist's mode.  Shape
+    (2**k,) + the leaf's shape; the first element varies slowest.
+
+    Why: a tuned design's peak effort can be its start-up control v(0), which depends on the
+    design and the initial state alone (the plant's other parameters do not reach the controller
+    at t = 0) and, on yue2017's ±0.002 box, is largest at a corner.  A random training sample
+    rarely holds a corner, so a design can keep every training plant under M while held-out
+    plants exceed it (benchmarks/RESULTS.md, "methods-h10c"); :func:`with_corners` puts the
+    corners into the training batch."""
+    unc.check_paths(sc)
+    dist = dict(unc.dists).get(path)
+    if dist is None:
+        raise ValueError(f"corners: {path!r} is not varied by the uncertainty (paths: {[p for p, _ in unc.dists]})")
+    nominal = np.asarray(_get(sc, path), np.float64)
+    if nominal.size > 10:
+        raise ValueError(f"corners: {path!r} has {nominal.size} elements; at most 10 (2**k corners)")
+    lo, hi = dist.support()
+    ends = np.asarray(list(itertools.product((lo, hi), repeat=nominal.size))).reshape((-1,) + nominal.shape)
+    return np.asarray(dist.apply(nominal, ends))
+
+
+def with_corners(batch: Scenario, sc: Scenario, unc: Uncertainty, path: str = "x0") -> Scenario:
+    """``batch`` (a sample around ``sc``, batch axis first) with ``path`` of its first 2**k loops set
+    to the :func:`corners` of its box; every other field keeps its draw, so the batch still spans the
+    other parameters.  ValueError if the batch has fewer than 2**k loops."""
+    c = corners(sc, unc, path)
+    leaf = jnp.asarray(_get(batch, path))
+    if leaf.ndim != c.ndim or leaf.shape[0] < c.shape[0]:
+        raise ValueError(f"with_corners: the batch needs at least {c.shape[0]} loops of {path!r} with shape "
+                         f"{c.shape[1:]} (got {leaf.shape})")
+    return _set(batch, path, leaf.at[: c.shape[0]].set(jnp.asarray(c, leaf.dtype)))
+
+
 # ----------------------------------------------------------------------------------------------
 # per-sample metrics and summaries
 # ----------------------------------------------------------------------------------------------

@@ -50,7 +50,7 @@ RECORD = ("t", "z1", "v", "valid")
 # Settings that define the sequence of iterates: a resumed run must match them exactly.
 TRAIN_KEYS = ("preset", "batch", "horizon", "dt", "seed", "weights", "tune", "lr", "mode", "objective", "patience",
               "schedule_iters", "clip", "heldout_seed_offset", "init", "method", "method_options", "budget_s",
-              "per_rule", "controller", "smooth", "v_margin", "reject")
+              "per_rule", "controller", "smooth", "v_margin", "reject", "corners")
 
 
 class RunError(ValueError):
@@ -339,12 +339,15 @@ def scenario_for(settings: Mapping[str, Any], dt: float, t_final: float, seed: i
     return scenario.as_float(sc)
 
 
-def sample_plants(sc: Any, n: int, seed: int, what: str) -> Any:
-    """n perturbed plants of ``sc`` (montecarlo.default_uncertainty), validated."""
+def sample_plants(sc: Any, n: int, seed: int, what: str, corners: bool = False) -> Any:
+    """n perturbed plants of ``sc`` (montecarlo.default_uncertainty), validated; ``corners``: the first
+    2**k start at the corners of the initial state's box (montecarlo.with_corners)."""
     unc = montecarlo.default_uncertainty()
     try:
         unc.validate(sc)
         batch = montecarlo.sample(sc, unc, jnp.arange(n), seed)
+        if corners:
+            batch = montecarlo.with_corners(batch, sc, unc)
         scenario.validate(batch, (n,))
     except ValueError as e:
         raise RunError(f"{what}: {e}") from e
@@ -463,7 +466,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
 
     say(f"training batch: {batch_n} perturbed '{preset}' plants (seed {seed}), horizon {settings['horizon']:g} s, "
         f"dt {settings['dt']:g} s ({train_sc.config.steps} RK4 steps)")
-    train_b = sample_plants(train_sc, batch_n, seed, "training batch")
+    train_b = sample_plants(train_sc, batch_n, seed, "training batch", bool(settings.get("corners")))
 
     if ck is not None:
         try:

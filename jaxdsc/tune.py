@@ -587,7 +587,8 @@ class Step(NamedTuple):
     u_eval, cost: the best design evaluated in this iteration and its mean batch cost J;
     u_next, opt_state: where the method goes next; sims: closed-loop simulations this iteration
     (one plant over the training horizon; a reverse-mode gradient counts as one); row: extra
-    entries for the history."""
+    entries for the history; rebase: the cost is over another training batch than the previous
+    iterations' (:class:`Switch` with ``first_batch``), so :func:`optimize`'s best starts over."""
 
     u_eval: dict[str, Array]
     cost: float
@@ -595,6 +596,7 @@ class Step(NamedTuple):
     opt_state: Any
     sims: int
     row: dict[str, float]
+    rebase: bool = False
 
 
 def _row(aux: dict[str, Array]) -> dict[str, float]:
@@ -952,15 +954,37 @@ class Switch:
     design ``first`` evaluated (e.g. CMA-ES to get away from a diverging start, then the gradient
     to descend).  Both are compiled before the first timed iteration.  The state says the phase:
     {"phase": 0, "k": iterations done, "best_u", "best", "inner": first's state} or
-    {"phase": 1, "inner": then's state}."""
+    {"phase": 1, "inner": then's state}.
+
+    ``first_batch``: the first method sees only the first ``first_batch`` loops of the training
+    batch (None: all), the second the whole batch.  Exploration then costs what a small batch
+    costs, while the gradient, whose iteration grows slowly with the batch, fits more plants.  The
+    batch's first loops should be a sample of the whole (a :func:`jaxdsc.montecarlo.sample` of
+    ``first_batch`` plants is the first ``first_batch`` of a larger one with the same seed).  The
+    costs before and after the switch are then over different batches, so at the switch the best
+    iterate of :func:`optimize` starts over (``Step.rebase``): the result is the best design on
+    the whole batch."""
 
     first: Any = dataclasses.field(default_factory=lambda: CMAES())
     then: Any = dataclasses.field(default_factory=lambda: Gradient())
     after: int = 20
+    first_batch: int | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.after, bool) or not isinstance(self.after, int) or self.after < 1:
             raise ValueError(f"Switch.after (CLI --switch-after) must be an integer >= 1 (got {self.after!r})")
+        fb = self.first_batch
+        if fb is not None and (isinstance(fb, bool) or not isinstance(fb, int) or fb < 1):
+            raise ValueError(f"Switch.first_batch must be None or an integer >= 1 (got {fb!r})")
+
+    def _first_train(self, train: Scenario) -> Scenario:
+        """The first method's batch: the first ``first_batch`` loops of ``train``."""
+        if self.first_batch is None:
+            return train
+        if self.first_batch > _nb(train):
+            raise ValueError(f"Switch.first_batch must be <= the training batch's {_nb(train)} loops "
+                             f"(got {self.first_batch})")
+        return jax.tree.map(lambda x: x[: self.first_batch], train)
 
     @property
     def name(self) -> str:
@@ -971,19 +995,21 @@ class Switch:
 
     def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
         if opt_state["phase"] == 0:
-            self.first.warmup(space, u, opt_state["inner"], train, w)
+            self.first.warmup(space, u, opt_state["inner"], self._first_train(train), w)
             self.then.warmup(space, u, self.then.init(u), train, w)
         else:
             self.then.warmup(space, u, opt_state["inner"], train, w)
 
     def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
         if opt_state["phase"] == 1 or opt_state["k"] == self.after:
-            if opt_state["phase"] == 0:  # the switch: the second method's first step, from the first's best
+            switch = opt_state["phase"] == 0
+            if switch:  # the second method's first step, from the first's best
                 u = opt_state["best_u"]
                 opt_state = {"phase": 1, "inner": self.then.init(u)}
             r = self.then.step(space, u, opt_state["inner"], train, w)
-            return r._replace(opt_state={"phase": 1, "inner": r.opt_state}, row=dict(r.row, phase=1.0))
-        r = self.first.step(space, u, opt_state["inner"], train, w)
+            return r._replace(opt_state={"phase": 1, "inner": r.opt_state}, row=dict(r.row, phase=1.0),
+                              rebase=switch and self.first_batch is not None)
+        r = self.first.step(space, u, opt_state["inner"], self._first_train(train), w)
         better = r.cost < opt_state["best"]
         st = {"phase": 0, "k": opt_state["k"] + 1, "best_u": r.u_eval if better else opt_state["best_u"],
               "best": r.cost if better else opt_state["best"], "inner": r.opt_state}
@@ -1009,11 +1035,12 @@ def make_method(name: str, **kw: Any) -> Any:
     """A method object by its CLI name: 'adam' (:class:`Gradient` with :func:`make_optimizer`;
     keywords lr, iters, clip, and :class:`Gradient`'s), 'lbfgs' (:class:`LBFGS`), 'cmaes' (:class:`CMAES`),
     'random' (:class:`OnePlusOneES`), 'cmaes+adam' (:class:`Switch`: CMA-ES with the keywords
-    sigma0, popsize, seed for ``after`` iterations, then 'adam' with the others)."""
+    sigma0, popsize, seed for ``after`` iterations on the first ``first_batch`` loops, then 'adam'
+    with the others)."""
     if name == "cmaes+adam":
         first = CMAES(**{k: kw.pop(k) for k in ("sigma0", "popsize", "seed") if k in kw})
-        after = kw.pop("after", 20)
-        return Switch(first, make_method("adam", **kw), after)
+        after, first_batch = kw.pop("after", 20), kw.pop("first_batch", None)
+        return Switch(first, make_method("adam", **kw), after, first_batch)
     if name == "adam":
         opt = make_optimizer(kw.pop("lr", 0.1), kw.pop("iters", 100), kw.pop("clip", 1.0))
         return Gradient(opt=opt, **kw)
@@ -1093,6 +1120,8 @@ def optimize(
         t0 = time.perf_counter()
         r = m.step(space, state.u, state.opt_state, train, weights)
         wall = state.wall_s + time.perf_counter() - t0
+        if r.rebase:  # the costs from here on are over another batch: the best starts over
+            state = state._replace(best_cost=math.inf, stale=0)
         improved = r.cost < state.best_cost * (1 - 1e-3)
         best = r.cost < state.best_cost
         row = {"iter": state.it, "cost": r.cost, **r.row, "best_cost": min(r.cost, state.best_cost),

@@ -224,3 +224,31 @@ def test_switch_runs_the_first_method_then_the_second_from_its_best():
         assert [r["cost"] for r in resumed.history] == [r["cost"] for r in h]
     with pytest.raises(ValueError, match="after"):
         tune.Switch(after=0)
+
+
+def test_switch_first_batch_explores_on_the_first_loops_and_keeps_the_best_on_the_whole_batch():
+    """Switch(first_batch=n): the first phase is the first method alone on the batch's first n
+    loops (a sample's first n plants are the n-plant sample of the same seed); at the switch the
+    best starts over, so the result is the best design on the whole batch, with its cost there."""
+    sc, train, w = _problem()
+    space = tune.GainSpace(names=("lam",))
+
+    def parts():
+        return tune.CMAES(sigma0=0.5, popsize=4, seed=1), tune.make_method("adam", lr=0.3, iters=6,
+                                                                            adjoint=jaxdsc.Forward())
+
+    m = tune.Switch(*parts(), after=3, first_batch=1)
+    h = tune.optimize(space, train, w, 5, m, tune.init(space, sc, m), patience=100)
+    one = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(1), 0)
+    first = parts()[0]
+    alone = tune.optimize(space, one, w, 3, first, tune.init(space, sc, first), patience=100)
+    assert [r["cost"] for r in h.history[:3]] == [r["cost"] for r in alone.history]
+    assert [r["best_cost"] for r in h.history[3:]] == [h.history[3]["cost"], min(r["cost"] for r in h.history[3:])]
+    assert h.best_cost == min(r["cost"] for r in h.history[3:])
+    whole = float(tune.batch_cost(space)(h.best_u, space.explicit(train), w)[0])
+    assert whole == pytest.approx(h.best_cost, rel=1e-6)
+    for bad in (0, True, 1.0):
+        with pytest.raises(ValueError, match="first_batch"):
+            tune.Switch(first_batch=bad)
+    with pytest.raises(ValueError, match="first_batch must be <= the training batch's 2 loops"):
+        tune.optimize(space, train, w, 1, tune.Switch(*parts(), after=3, first_batch=3), patience=100)

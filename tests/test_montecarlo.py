@@ -657,3 +657,29 @@ def test_cli_gains_file_messages(tmp_path, capsys):
     assert cli.main(args + ["--gains", str(g), "--uncertainty", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "warning" in err and "unstable" in err and "lacks lam, tau" in err
+
+
+def test_corners_are_the_box_vertices_and_bound_the_start_up_control():
+    """corners(): the 2**k vertices of a leaf's box by each Dist's mode; with_corners() moves only the
+    first 2**k loops' leaf there.  On yue2017 the start-up control v(0) depends on the initial state
+    alone and the corners bound it over a random sample (what makes them worth training on)."""
+    sc = jaxdsc.presets.yue2017(t_final=0.002, dt=1e-3, record_dt=1e-3)
+    c = mc.corners(sc, UNC)
+    nominal = np.asarray(sc.x0)
+    np.testing.assert_allclose(c, nominal + np.array([[-2e-3, -2e-3], [-2e-3, 2e-3], [2e-3, -2e-3], [2e-3, 2e-3]]),
+                               rtol=1e-6)
+    scale = mc.Uncertainty.from_dict({"params.hysteresis.alpha": mc.uniform(0.8, 1.2)})
+    alpha = float(np.asarray(sc.params.hysteresis.alpha))
+    np.testing.assert_allclose(mc.corners(sc, scale, "params.hysteresis.alpha"), [0.8 * alpha, 1.2 * alpha], rtol=1e-6)
+    batch = mc.sample(sc, UNC, jnp.arange(40), 0)
+    moved = mc.with_corners(batch, sc, UNC)
+    np.testing.assert_allclose(np.asarray(moved.x0)[:4], c, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(moved.x0)[4:], np.asarray(batch.x0)[4:])
+    for a, b in zip(jax.tree.leaves(moved.replace(x0=batch.x0)), jax.tree.leaves(batch), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    v0 = np.abs(np.asarray(jaxdsc.rollout_batch(moved, record=("v",)).v)[:, 0])
+    assert v0[:4].max() >= v0.max()
+    with pytest.raises(ValueError, match="not varied"):
+        mc.corners(sc, scale, "x0")
+    with pytest.raises(ValueError, match="at least 4 loops"):
+        mc.with_corners(mc.sample(sc, UNC, jnp.arange(3), 0), sc, UNC)

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxdsc import runs, tune
+import jaxdsc
+from jaxdsc import montecarlo, runs, tune
 
 ROOT = Path(__file__).resolve().parents[1]
 # forward mode on two gains compiles in about half the time of the default reverse mode on seven
@@ -216,7 +217,7 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
     for opt in ("--preset", "--iters", "--batch", "--horizon", "--dt", "--eval-horizon", "--eval-dt", "--eval-batch",
                 "--seed", "--w-track", "--w-late", "--w-effort", "--w-chatter", "--w-sat", "--w-peak", "--v-limit",
                 "--v-soft", "--tune", "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet",
-                "--schedule-iters", "--init", "--method-seed", "--v-margin", "--reject", "--switch-after"):
+                "--schedule-iters", "--init", "--method-seed", "--v-margin", "--reject", "--switch-after", "--corners"):
         assert opt in text, opt
     # the defaults a new user gets: the setting of benchmarks/RESULTS.md "defaults-m23p50"
     args = cli.build_parser().parse_args([])
@@ -329,3 +330,17 @@ def test_init_messages_name_the_field(tmp_path: Path, capsys: pytest.CaptureFixt
         err = capsys.readouterr().err
         assert says in err and "--init" in err, err
     assert not (tmp_path / "x" / "checkpoint.pkl").exists()
+
+
+def test_corners_option_puts_the_first_training_plants_at_the_initial_states_corners(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--corners: recorded in the settings (a resume with another value is refused, TRAIN_KEYS), the
+    training batch's first 4 plants start at the corners of x0's box; fewer than 4 plants are refused."""
+    assert cli._train_settings(cli.build_parser().parse_args(["--corners"]))["corners"] is True
+    assert "corners" not in cli._train_settings(cli.build_parser().parse_args([])) and "corners" in runs.TRAIN_KEYS
+    sc = jaxdsc.presets.yue2017(t_final=0.2, dt=1e-3)
+    batch = runs.sample_plants(sc, 6, 3, "training batch", corners=True)
+    np.testing.assert_allclose(np.asarray(batch.x0)[:4], montecarlo.corners(sc, montecarlo.default_uncertainty()))
+    np.testing.assert_array_equal(np.asarray(batch.x0)[4:], np.asarray(runs.sample_plants(sc, 6, 3, "t").x0)[4:])
+    assert cli.main([*TINY, "--iters", "1", "--corners", "--out", str(tmp_path / "c")]) == 2
+    assert "training batch: with_corners: the batch needs at least 4 loops" in capsys.readouterr().err

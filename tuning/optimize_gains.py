@@ -115,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--preset", default="yue2017", choices=presets, help="scenario preset (jaxdsc.presets)")
     g.add_argument("--batch", type=_positive_int, default=8, metavar="N",
                    help="training sample size: perturbed plants drawn with --seed")
+    g.add_argument("--corners", action="store_true", help="the first 4 training plants start at x0's corners")
     g.add_argument("--horizon", type=_positive_float, default=5.0, metavar="S",
                    help="training horizon in seconds (a multiple of the 0.01 s record spacing)")
     g.add_argument("--dt", type=_positive_float, default=5e-4, metavar="DT",
@@ -281,6 +282,7 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
         **({"budget_s": args.budget_s} if args.budget_s is not None else {}),
         **({"per_rule": True} if args.per_rule else {}),
         **({"v_margin": args.v_margin} if args.v_margin else {}),
+        **({"corners": True} if args.corners else {}),
         **({"smooth": list(args.smooth)} if args.smooth is not None else {}),
         **({"reject": args.reject} if args.reject is not None else {}),
         **({"controller": args.controller} if args.controller != "dsc" else {}),

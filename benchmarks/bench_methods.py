@@ -91,14 +91,10 @@ def done_keys(path: Path | None = None) -> set[str]:
 
 def plants(sc, n: int, seed: int, corners: bool = False):  # noqa: ANN001, ANN201
     """``n`` perturbed copies of ``sc`` (the default uncertainty) drawn with ``seed``: a training draw or a held-out
-    sample; ``corners``: the first four at the corners of the initial state's box (montecarlo.with_corners)."""
-    import jax.numpy as jnp
+    sample; ``corners``: the first four at the corners of the initial state's box (runs.sample_plants)."""
+    from jaxdsc import runs
 
-    from jaxdsc import montecarlo
-
-    unc = montecarlo.default_uncertainty()
-    batch = montecarlo.sample(sc, unc, jnp.arange(n), seed)
-    return montecarlo.with_corners(batch, sc, unc) if corners else batch
+    return runs.sample_plants(sc, n, seed, "plants", corners)
 
 
 def training_weights(spec: dict):  # noqa: ANN201
@@ -178,10 +174,10 @@ def run_one(spec: dict) -> dict:
         method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, training_weights(spec), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
+    start = spec["switch"] if spec.get("first_batch") else 0  # before the switch the costs are the first plants'
     row = {"key": key(spec), **spec, "d": space.size(st.u), "iters": st.it, "compile_s": st.compile_s,
            "wall_s": st.wall_s, "sims": st.sims, "best_cost": st.best_cost,
-           # with first_batch the costs before the switch are over the first plants only: the curve starts at it
-           "curve": [[round(r["wall_s"], 3), r["best_cost"]] for r in st.history[spec.get("first_batch") and spec["switch"]:]],
+           "curve": [[round(r["wall_s"], 3), r["best_cost"]] for r in st.history[start:]],
            "cost_trace": [r["cost"] for r in st.history]}
     # held-out: two independent samples at the default step over the full horizon
     ev = scenario.as_float(presets.yue2017())
@@ -518,6 +514,8 @@ def cmd_report(args: argparse.Namespace) -> None:
     rows = load()
     if not rows:
         raise SystemExit(f"no runs in {RUNS}")
+    if len({bool(r.get("corners")) for r in rows}) > 1:
+        raise SystemExit(f"{RUNS} mixes runs with and without --corners: give them separate tags")
     ch = chosen(rows)
     lines = [
         "## Methods: gradient vs CMA-ES at equal wall time (`bench_methods.py"
@@ -682,7 +680,8 @@ def main() -> None:
     r.add_argument("--first-batch", type=int, default=None,
                    help="cmaes+adam, cmaes+lbfgs: CMA-ES on the first N training plants only (tune.Switch.first_batch)")
     r.add_argument("--corners", action="store_true",
-                   help="the first 4 training plants at the corners of the initial state's box (montecarlo.with_corners)")
+                   help="the first 2**k training plants (4 for yue2017) at the corners of the initial state's box "
+                        "(montecarlo.with_corners)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--cores", default="0,1")
     j = sub.add_parser("job")

@@ -384,10 +384,10 @@ def corners(sc: Scenario, unc: Uncertainty, path: str = "x0") -> np.ndarray:
 
     Why: a tuned design's peak effort can be its start-up control v(0), which depends on the
     design and the initial state alone (the plant's other parameters do not reach the controller
-    at t = 0) and, on yue2017's ±0.002 box, is largest at a corner.  A random training sample
-    rarely holds a corner, so a design can keep every training plant under M while held-out
-    plants exceed it (benchmarks/RESULTS.md, "methods-h10c"); :func:`with_corners` puts the
-    corners into the training batch."""
+    at t = 0) and, on yue2017's ±0.002 box, is largest on the edge x₁(0) = -0.002, where two of
+    the corners lie.  A random training sample seldom reaches the edge, so a design can keep every
+    training plant under M while held-out plants exceed it (benchmarks/RESULTS.md "methods-h10c");
+    :func:`with_corners` puts the corners into the training batch."""
     unc.check_paths(sc)
     dist = dict(unc.dists).get(path)
     if dist is None:
@@ -397,7 +397,7 @@ def corners(sc: Scenario, unc: Uncertainty, path: str = "x0") -> np.ndarray:
         raise ValueError(f"corners: {path!r} has {nominal.size} elements; at most 10 (2**k corners)")
     lo, hi = dist.support()
     ends = np.asarray(list(itertools.product((lo, hi), repeat=nominal.size))).reshape((-1,) + nominal.shape)
-    return np.asarray(dist.apply(nominal, ends))
+    return np.stack([np.asarray(dist.apply(nominal, e)) for e in ends])
 
 
 def with_corners(batch: Scenario, sc: Scenario, unc: Uncertainty, path: str = "x0") -> Scenario:

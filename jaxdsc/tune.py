@@ -963,7 +963,8 @@ class Switch:
     ``first_batch`` plants is the first ``first_batch`` of a larger one with the same seed).  The
     costs before and after the switch are then over different batches, so at the switch the best
     iterate of :func:`optimize` starts over (``Step.rebase``): the result is the best design on
-    the whole batch."""
+    the whole batch (a run that stops before the switch returns the first method's best on the
+    first loops, with its cost there), and the history's best cost may rise at the switch."""
 
     first: Any = dataclasses.field(default_factory=lambda: CMAES())
     then: Any = dataclasses.field(default_factory=lambda: Gradient())
@@ -1121,7 +1122,7 @@ def optimize(
         r = m.step(space, state.u, state.opt_state, train, weights)
         wall = state.wall_s + time.perf_counter() - t0
         if r.rebase:  # the costs from here on are over another batch: the best starts over
-            state = state._replace(best_cost=math.inf, stale=0)
+            state = state._replace(best_cost=math.inf)
         improved = r.cost < state.best_cost * (1 - 1e-3)
         best = r.cost < state.best_cost
         row = {"iter": state.it, "cost": r.cost, **r.row, "best_cost": min(r.cost, state.best_cost),

@@ -229,24 +229,41 @@ def test_switch_runs_the_first_method_then_the_second_from_its_best():
 def test_switch_first_batch_explores_on_the_first_loops_and_keeps_the_best_on_the_whole_batch():
     """Switch(first_batch=n): the first phase is the first method alone on the batch's first n
     loops (a sample's first n plants are the n-plant sample of the same seed); at the switch the
-    best starts over, so the result is the best design on the whole batch, with its cost there."""
+    best starts over, so the result is the best design on the whole batch, with its cost there;
+    resume before the switch == uninterrupted."""
     sc, train, w = _problem()
+    # the second plant starts farther from the reference, so the batch costs more than its first plant alone and
+    # the first phase's best (on that plant) would stay the best without the restart (asserted below)
+    train = train.replace(x0=train.x0.at[1].add(0.02))
     space = tune.GainSpace(names=("lam",))
 
     def parts():
         return tune.CMAES(sigma0=0.5, popsize=4, seed=1), tune.make_method("adam", lr=0.3, iters=6,
                                                                             adjoint=jaxdsc.Forward())
 
-    m = tune.Switch(*parts(), after=3, first_batch=1)
+    def method():
+        return tune.Switch(*parts(), after=3, first_batch=1)
+
+    m = method()
     h = tune.optimize(space, train, w, 5, m, tune.init(space, sc, m), patience=100)
-    one = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(1), 0)
+    one = jax.tree.map(lambda x: x[:1], train)
+    head = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(1), 0)  # a sample's first plants
+    for a, b in zip(jax.tree.leaves(head), jax.tree.leaves(train), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[:1])
     first = parts()[0]
     alone = tune.optimize(space, one, w, 3, first, tune.init(space, sc, first), patience=100)
     assert [r["cost"] for r in h.history[:3]] == [r["cost"] for r in alone.history]
+    # the first phase's best, on one plant, is below every cost on the whole batch: without the restart it would stay
+    assert alone.best_cost < min(r["cost"] for r in h.history[3:])
     assert [r["best_cost"] for r in h.history[3:]] == [h.history[3]["cost"], min(r["cost"] for r in h.history[3:])]
     assert h.best_cost == min(r["cost"] for r in h.history[3:])
     whole = float(tune.batch_cost(space)(h.best_u, space.explicit(train), w)[0])
     assert whole == pytest.approx(h.best_cost, rel=1e-6)
+    half = tune.optimize(space, train, w, 2, m, tune.init(space, sc, m), patience=100)  # saved before the switch
+    m2 = method()
+    resumed = tune.optimize(space, train, w, 5, m2, tune.state_from_payload(tune.state_to_payload(half, m), m2),
+                            patience=100)
+    assert [r["best_cost"] for r in resumed.history] == [r["best_cost"] for r in h.history]
     for bad in (0, True, 1.0):
         with pytest.raises(ValueError, match="first_batch"):
             tune.Switch(first_batch=bad)

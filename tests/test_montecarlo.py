@@ -671,6 +671,8 @@ def test_corners_are_the_box_vertices_and_bound_the_start_up_control():
     scale = mc.Uncertainty.from_dict({"params.hysteresis.alpha": mc.uniform(0.8, 1.2)})
     alpha = float(np.asarray(sc.params.hysteresis.alpha))
     np.testing.assert_allclose(mc.corners(sc, scale, "params.hysteresis.alpha"), [0.8 * alpha, 1.2 * alpha], rtol=1e-6)
+    absolute = mc.Uncertainty.from_dict({"x0": mc.uniform(0.1, 0.3, "absolute")})
+    np.testing.assert_allclose(mc.corners(sc, absolute), [[0.1, 0.1], [0.1, 0.3], [0.3, 0.1], [0.3, 0.3]], rtol=1e-6)
     batch = mc.sample(sc, UNC, jnp.arange(40), 0)
     moved = mc.with_corners(batch, sc, UNC)
     np.testing.assert_allclose(np.asarray(moved.x0)[:4], c, rtol=1e-6)

@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--preset", default="yue2017", choices=presets, help="scenario preset (jaxdsc.presets)")
     g.add_argument("--batch", type=_positive_int, default=8, metavar="N",
                    help="training sample size: perturbed plants drawn with --seed")
-    g.add_argument("--corners", action="store_true", help="the first 4 training plants start at x0's corners")
+    g.add_argument("--corners", action="store_true", help="the first 2**k training plants start at x0's corners (4: yue2017)")
     g.add_argument("--horizon", type=_positive_float, default=5.0, metavar="S",
                    help="training horizon in seconds (a multiple of the 0.01 s record spacing)")
     g.add_argument("--dt", type=_positive_float, default=5e-4, metavar="DT",

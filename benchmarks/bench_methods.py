@@ -391,7 +391,7 @@ def cmd_gap(args: argparse.Namespace) -> None:
     w = tune.CostWeights()
     print(f"| d | method | plants × s | draw | train | fresh ({args.n} plants) | p99 max\\|v\\| fresh | held-out 50 s |\n"
           "|---|---|---|---|---|---|---|---|")
-    med = {}
+    med, fresh = {}, {}  # fresh: the fresh sample per (step, horizon), drawn once
     for (rung, budget, lab), rs in sorted(chosen(load()).items(), key=_order):
         if args.rung and rung != args.rung:
             continue
@@ -401,7 +401,9 @@ def cmd_gap(args: argparse.Namespace) -> None:
             sc = scenario.as_float(presets.yue2017(dt=r["dt"], t_final=r["horizon"]))
             u = best_design(r)
             tr = cost(u, space.explicit(plants(sc, r["batch"], r["draw"], r.get("corners", False))), w)[1]
-            fr = cost(u, space.explicit(plants(sc, args.n, args.seed)), w)[1]
+            if (r["dt"], r["horizon"]) not in fresh:
+                fresh[r["dt"], r["horizon"]] = plants(sc, args.n, args.seed)
+            fr = cost(u, space.explicit(fresh[r["dt"], r["horizon"]]), w)[1]
             row = (float(np.mean(tr["cost"])), float(np.mean(fr["cost"])),
                    float(np.mean([r["heldout"][str(s)]["cost"] for s in HELDOUT_SEEDS])))
             med.setdefault((rung, budget, r["batch"], r["horizon"], lab), []).append(row)

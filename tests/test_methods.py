@@ -189,16 +189,18 @@ def test_gradient_reject_goes_back_to_the_best_iterate_and_halves_the_step():
         tune.Gradient(reject=0.5)
 
 
+def _switch_parts():
+    """CMA-ES and forward-mode Adam on one gain, the two halves of the Switch tests."""
+    return tune.CMAES(sigma0=0.5, popsize=4, seed=1), tune.make_method("adam", lr=0.3, iters=6, adjoint=jaxdsc.Forward())
+
+
 def test_switch_runs_the_first_method_then_the_second_from_its_best():
     """tune.Switch(first, then, after): ``after`` iterations of CMA-ES, then Adam from the best
     design CMA-ES evaluated, each phase the same iterates as the method run alone; resume ==
     uninterrupted in either phase (forward mode on one gain)."""
     sc, train, w = _problem()
     space = tune.GainSpace(names=("lam",))
-
-    def parts():
-        return tune.CMAES(sigma0=0.5, popsize=4, seed=1), tune.make_method("adam", lr=0.3, iters=6,
-                                                                            adjoint=jaxdsc.Forward())
+    parts = _switch_parts
 
     def method():
         return tune.Switch(*parts(), after=3)
@@ -236,10 +238,7 @@ def test_switch_first_batch_explores_on_the_first_loops_and_keeps_the_best_on_th
     # the first phase's best (on that plant) would stay the best without the restart (asserted below)
     train = train.replace(x0=train.x0.at[1].add(0.02))
     space = tune.GainSpace(names=("lam",))
-
-    def parts():
-        return tune.CMAES(sigma0=0.5, popsize=4, seed=1), tune.make_method("adam", lr=0.3, iters=6,
-                                                                            adjoint=jaxdsc.Forward())
+    parts = _switch_parts
 
     def method():
         return tune.Switch(*parts(), after=3, first_batch=1)

@@ -65,7 +65,8 @@ def key(spec: dict) -> str:
             + (f"|x{spec['switch']}" if spec.get("switch") else "")
             + (f"|m{spec['v_limit']:g}" if spec.get("v_limit") else "")
             + (f"|f{spec['first_batch']}" if spec.get("first_batch") else "")
-            + ("|c" if spec.get("corners") else ""))
+            + {None: "", True: "|c", "startup": "|cs"}[spec.get("corners")]
+            + (f"{spec['startup_weight']:g}" if spec.get("startup_weight") is not None else ""))
 
 
 def use_tag(tag: str | None) -> None:
@@ -89,19 +90,24 @@ def done_keys(path: Path | None = None) -> set[str]:
 # ----------------------------------------------------------------------------------------------
 
 
-def plants(sc, n: int, seed: int, corners: bool = False):  # noqa: ANN001, ANN201
+def plants(sc, n: int, seed: int, corners: bool | str | None = None):  # noqa: ANN001, ANN201
     """``n`` perturbed copies of ``sc`` (the default uncertainty) drawn with ``seed``: a training draw or a held-out
-    sample; ``corners``: the first four at the corners of the initial state's box (runs.sample_plants)."""
+    sample; ``corners`` True: the first four at the corners of the initial state's box (runs.sample_plants)."""
     from jaxdsc import runs
 
-    return runs.sample_plants(sc, n, seed, "plants", corners)
+    return runs.sample_plants(sc, n, seed, "plants", corners is True)
 
 
 def training_weights(spec: dict):  # noqa: ANN201
-    """The training cost's weights of a run: the defaults, with M = ``v_limit`` when the run has a margin."""
-    from jaxdsc import tune
+    """The training cost's weights of a run: the defaults, with M = ``v_limit`` when the run has a margin, and
+    with corners "startup" the start-up peak from the initial state's corners (``CostWeights.startup``)."""
+    from jaxdsc import montecarlo, presets, tune
 
-    return tune.CostWeights(**({"v_limit": spec["v_limit"]} if spec.get("v_limit") else {}))
+    kw = {"v_limit": spec["v_limit"]} if spec.get("v_limit") else {}
+    if spec.get("corners") == "startup":
+        kw["startup"] = tuple(map(tuple, montecarlo.corners(presets.yue2017(), montecarlo.default_uncertainty()).tolist()))
+        kw["startup_weight"] = spec.get("startup_weight", 1.0)
+    return tune.CostWeights(**kw)
 
 
 def best_design(r: dict) -> dict:
@@ -151,7 +157,7 @@ def run_one(spec: dict) -> dict:
 
     space = tune.GainSpace.ladder(spec["rung"])
     sc = scenario.as_float(presets.yue2017(dt=spec["dt"], t_final=spec["horizon"]))
-    train = plants(sc, spec["batch"], spec["draw"], spec.get("corners", False))
+    train = plants(sc, spec["batch"], spec["draw"], spec.get("corners"))
     kw = {HYPER[spec["method"]]: spec["hyper"]}
     if spec["method"] in ("cmaes", "random", *SWITCHED):
         kw["seed"] = spec["draw"]
@@ -221,11 +227,14 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         **({"switch": args.switch} if method in SWITCHED else {}),
                         **({"v_limit": args.v_limit} if args.v_limit else {}),
                         **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
-                        **({"corners": True} if args.corners else {})})
+                        **({"corners": True if args.corners == "batch" else args.corners} if args.corners else {}),
+                        **({"startup_weight": args.startup_weight} if args.startup_weight is not None else {})})
     return out
 
 
 def cmd_run(args: argparse.Namespace) -> None:
+    if args.startup_weight is not None and args.corners != "startup":
+        raise SystemExit("--startup-weight needs --corners startup")
     todo = [s for s in specs(args) if key(s) not in done_keys()]
     print(f"{len(todo)} run(s) to do", flush=True)
     cores = [int(c) for c in args.cores.split(",")][: args.jobs]
@@ -299,7 +308,7 @@ def cmd_rescore(args: argparse.Namespace) -> None:
     for r in load():
         space = tune.GainSpace.ladder(r["rung"])
         sc = scenario.as_float(presets.yue2017(dt=args.dt, t_final=r["horizon"]))
-        train = plants(sc, r["batch"], r["draw"], r.get("corners", False))
+        train = plants(sc, r["batch"], r["draw"], r.get("corners"))
         j = float(tune.batch_cost(space)(best_design(r), space.explicit(train), training_weights(r))[0])
         print(f"| {r['d']} | {label(r)} | {r['draw']} | {r['dt']:g} | {r['best_cost']:.4g} | {j:.4g} | {r['iters']} |",
               flush=True)
@@ -400,7 +409,7 @@ def cmd_gap(args: argparse.Namespace) -> None:
         for r in sorted(rs, key=lambda r: r["draw"]):
             sc = scenario.as_float(presets.yue2017(dt=r["dt"], t_final=r["horizon"]))
             u = best_design(r)
-            tr = cost(u, space.explicit(plants(sc, r["batch"], r["draw"], r.get("corners", False))), w)[1]
+            tr = cost(u, space.explicit(plants(sc, r["batch"], r["draw"], r.get("corners"))), w)[1]
             if (r["dt"], r["horizon"]) not in fresh:
                 fresh[r["dt"], r["horizon"]] = plants(sc, args.n, args.seed)
             fr = cost(u, space.explicit(fresh[r["dt"], r["horizon"]]), w)[1]
@@ -516,8 +525,8 @@ def cmd_report(args: argparse.Namespace) -> None:
     rows = load()
     if not rows:
         raise SystemExit(f"no runs in {RUNS}")
-    if len({bool(r.get("corners")) for r in rows}) > 1:
-        raise SystemExit(f"{RUNS} mixes runs with and without --corners: give them separate tags")
+    if len({(r.get("corners"), r.get("startup_weight")) for r in rows}) > 1:
+        raise SystemExit(f"{RUNS} mixes runs with different --corners or --startup-weight: give them separate tags")
     ch = chosen(rows)
     lines = [
         "## Methods: gradient vs CMA-ES at equal wall time (`bench_methods.py"
@@ -535,7 +544,10 @@ def cmd_report(args: argparse.Namespace) -> None:
         + "".join(sorted({f" Training cost with M = {r['v_limit']:g} (a margin; held-out at M = 25)."
                           for r in rows if r.get("v_limit")}))
         + (" The first 4 training plants start at the corners of the initial state's box (`montecarlo.with_corners`)."
-           if any(r.get("corners") for r in rows) else "")
+           if rows[0].get("corners") is True else "")
+        + (f" The training cost adds, for every plant, {rows[0].get('startup_weight', 1):g} × the smooth peak term of "
+           "its first 0.05 s restarted from each of the 4 corners of the initial state's box (`tune.CostWeights.startup`)."
+           if rows[0].get("corners") == "startup" else "")
         + (" Rows `.../CMA-ES on N plants` run their CMA-ES generations on the draw's first N plants "
            "(`tune.Switch(first_batch=N)`); their curves start at the switch, on the whole batch."
            if any(r.get("first_batch") for r in rows) else "")
@@ -681,9 +693,12 @@ def main() -> None:
                    help="M in the training cost (a margin below the held-out's 25; default: 25)")
     r.add_argument("--first-batch", type=int, default=None,
                    help="cmaes+adam, cmaes+lbfgs: CMA-ES on the first N training plants only (tune.Switch.first_batch)")
-    r.add_argument("--corners", action="store_true",
-                   help="the first 2**k training plants (4 for yue2017) at the corners of the initial state's box "
-                        "(montecarlo.with_corners)")
+    r.add_argument("--corners", nargs="?", const="batch", choices=("batch", "startup"), default=None,
+                   help="batch (the default with no value): the first 2**k training plants (4 for yue2017) at the "
+                        "corners of the initial state's box (montecarlo.with_corners); startup: every training plant "
+                        "also restarted from each corner for its start-up peak (tune.CostWeights.startup)")
+    r.add_argument("--startup-weight", type=float, default=None,
+                   help="with --corners startup: the start-up terms' weight (tune.CostWeights.startup_weight; default 1)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--cores", default="0,1")
     j = sub.add_parser("job")

@@ -58,7 +58,8 @@ def gradient_adjoint(adjoint: Adjoint | None, batch: Scenario) -> Adjoint:
 
 @pytree_dataclass
 class CostWeights:
-    """Weights and reference scales of :func:`tracking_cost` (all traced scalars).
+    """Weights and reference scales of :func:`tracking_cost` (traced scalars; ``startup`` and
+    ``startup_s`` are static).
 
     J = w_track  <z_1²>/z_ref²  +  w_late <z_1²>_{t >= transient}/z_ref²
       + w_effort <v²>/v_ref²     +  w_chatter <v̇²>/vdot_ref²
@@ -72,7 +73,12 @@ class CostWeights:
     :mod:`jaxdsc.runs`) prices the exact max |v| instead, w_peak max(max|v| - M, 0)².  The bound's
     excess grows with the time |v| spends near its peak and with log(steps) (0.4-1.8 on tuned
     designs over 50 s at dt 2.5e-4), so a loop whose max |v| is 24 can pay the smooth term.
-    <·> is the time average over the horizon (or the late window).
+    <·> is the time average over the horizon (or the late window).  Defaults are scaled so each term but
+    the peak is O(1) for the paper's gains (whose start-up peak of 45 on the nominal plant costs
+    about 4000; w_peak = 10 makes staying under M worth more than any other term):
+    z_ref = 0.006 (RMS z_1 of the paper's gains as simulated here, 0.0059 over 50 s; the paper prints
+    no RMS, S-12), v_ref = 10, vdot_ref = 400 1/s (the paper's
+    ≈10 Hz chatter), M = 25 (Fig. 3, Assumption 4), s = 0.5.
 
     ``startup`` (static): initial states (each of n floats) whose start-up peak the *training*
     objective also prices.  Every loop of a batch is then restarted from each of them and simulated
@@ -83,15 +89,11 @@ class CostWeights:
     an edge of the initial state's box, which a random training draw seldom reaches
     (:func:`jaxdsc.montecarlo.corners`); unlike corners inside the batch, these restarts add
     nothing to the tracking average.  Each is startup_s / t_final of a loop in steps, but they are a
-    second scan in every cost: on benchmarks/RESULTS.md "methods-h10cs" iterations were 6–16 %
-    slower and compiling took 2.1–2.4× as long, and neither method's held-out cost improved.  The
+    second scan in every cost: a CMA-ES generation on benchmarks/RESULTS.md "methods-h10cs" costs 3–5 %
+    more (measured apart) and compiles 1.6× as long, and neither method's held-out cost improved on the
+    corners in the batch (:func:`jaxdsc.montecarlo.with_corners`).  The
     evaluation cost (``exact``) leaves the term out.  ``startup`` must be a tuple of tuples of floats
-    (hashable: e.g. ``tuple(map(tuple, montecarlo.corners(sc, unc).tolist()))``).  Defaults are scaled so each term but
-    the peak is O(1) for the paper's gains (whose start-up peak of 45 on the nominal plant costs
-    about 4000; w_peak = 10 makes staying under M worth more than any other term):
-    z_ref = 0.006 (RMS z_1 of the paper's gains as simulated here, 0.0059 over 50 s; the paper prints
-    no RMS, S-12), v_ref = 10, vdot_ref = 400 1/s (the paper's
-    ≈10 Hz chatter), M = 25 (Fig. 3, Assumption 4), s = 0.5.
+    (hashable: e.g. ``tuple(map(tuple, montecarlo.corners(sc, unc).tolist()))``).
     """
 
     track: Array = 1.0

@@ -105,7 +105,7 @@ def training_weights(spec: dict):  # noqa: ANN201
 
     kw = {"v_limit": spec["v_limit"]} if spec.get("v_limit") else {}
     if spec.get("corners") == "startup":
-        kw["startup"] = tuple(map(tuple, montecarlo.corners(presets.yue2017(), montecarlo.default_uncertainty()).tolist()))
+        kw["startup"] = tune.startup_states(montecarlo.corners(presets.yue2017(), montecarlo.default_uncertainty()))
         kw["startup_weight"] = spec.get("startup_weight", 1.0)
     return tune.CostWeights(**kw)
 

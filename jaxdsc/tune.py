@@ -93,7 +93,7 @@ class CostWeights:
     more (measured apart) and compiles 1.6× as long, and neither method's held-out cost improved on the
     corners in the batch (:func:`jaxdsc.montecarlo.with_corners`).  The
     evaluation cost (``exact``) leaves the term out.  ``startup`` must be a tuple of tuples of floats
-    (hashable: e.g. ``tuple(map(tuple, montecarlo.corners(sc, unc).tolist()))``).
+    (hashable): :func:`startup_states` makes one from an array, e.g. ``montecarlo.corners(sc, unc)``.
     """
 
     track: Array = 1.0
@@ -143,6 +143,15 @@ def cost_terms(res: sim.Result, w: CostWeights, t_final: float, transient: float
     }
 
 
+def startup_states(states: Any) -> tuple[tuple[float, ...], ...]:
+    """``CostWeights.startup`` from initial states (C, n) given as any array-like (e.g. the
+    :func:`jaxdsc.montecarlo.corners` of x0's box): the hashable tuple of tuples the static field needs."""
+    a = np.asarray(states, np.float64)
+    if a.ndim != 2:
+        raise ValueError(f"startup_states: initial states must be a (C, n) array (got shape {a.shape})")
+    return tuple(tuple(float(v) for v in row) for row in a)
+
+
 def startup_config(cfg: SimConfig, w: CostWeights) -> SimConfig:
     """The settings of ``w.startup``'s short restarts: ``cfg`` over ``w.startup_s`` s, validated."""
     short = dataclasses.replace(cfg, t_final=float(w.startup_s), transient=None)
@@ -157,7 +166,8 @@ def check_startup(w: CostWeights, batch: Scenario) -> None:
     """ValueError unless ``w.startup`` fits ``batch``: initial states of n finite floats, and a
     start-up window the batch's step and record spacing allow (:class:`CostWeights`)."""
     if not isinstance(w.startup, tuple) or not all(isinstance(x, tuple) for x in w.startup):
-        raise ValueError(f"CostWeights.startup must be a tuple of tuples of floats (hashable; got {type(w.startup).__name__})")
+        raise ValueError("CostWeights.startup must be a tuple of tuples of floats (hashable; tune.startup_states "
+                         f"makes one from an array; got {type(w.startup).__name__})")
     if not w.startup:
         return
     n = batch.x0.shape[-1]

@@ -20,7 +20,7 @@ def _batch(n: int = 3, t_final: float = 0.2) -> tuple[jaxdsc.Scenario, jaxdsc.Sc
 
 
 def _corners(sc: jaxdsc.Scenario) -> tuple[tuple[float, ...], ...]:
-    return tuple(tuple(float(v) for v in x) for x in montecarlo.corners(sc, UNC))
+    return tune.startup_states(montecarlo.corners(sc, UNC))
 
 
 def test_startup_term_is_each_plants_peak_restarted_from_each_state():

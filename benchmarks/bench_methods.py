@@ -61,6 +61,7 @@ def key(spec: dict) -> str:
     return (k + (f"|w{spec['window']}" if spec.get("window") else "")
             + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else "")
             + (f"|r{spec['reject']:g}" if spec.get("reject") else "")
+            + (f"|n{spec['schedule']}" if spec.get("schedule") else "")
             + (f"|g{spec['grad_dt']:g}" if spec.get("grad_dt") else "")
             + (f"|x{spec['switch']}" if spec.get("switch") else "")
             + (f"|m{spec['v_limit']:g}" if spec.get("v_limit") else "")
@@ -173,6 +174,8 @@ def run_one(spec: dict) -> dict:
         kw["smooth_vdot"], kw["smooth_chat"] = spec["smooth"]
     if spec.get("reject"):
         kw["reject"] = spec["reject"]
+    if spec.get("schedule"):
+        kw["iters"] = spec["schedule"]  # the learning-rate schedule's length (tune.make_optimizer; default 100)
     if spec["method"] == "cmaes+lbfgs":  # a benchmark-only variant (measured, not kept in the library)
         after, first_batch = kw.pop("after"), kw.pop("first_batch", None)
         method = tune.Switch(tune.CMAES(seed=kw.pop("seed")), tune.LBFGS(**kw), after, first_batch)
@@ -224,6 +227,7 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         **({"window": args.window} if args.window and method in ADAM else {}),
                         **({"smooth": smooth} if smooth and method in ADAM else {}),
                         **({"reject": args.reject} if args.reject and method in ADAM else {}),
+                        **({"schedule": args.schedule_iters} if args.schedule_iters and method in ADAM else {}),
                         **({"switch": args.switch} if method in SWITCHED else {}),
                         **({"v_limit": args.v_limit} if args.v_limit else {}),
                         **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
@@ -470,6 +474,7 @@ def label(r: dict) -> str:
             + (f"/gradient dt {r['grad_dt']:g} s" if r.get("grad_dt") else "")
             + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else "")
             + (f"/reject {r['reject']:g}" if r.get("reject") else "")
+            + (f"/schedule {r['schedule']}" if r.get("schedule") else "")
             + (f"/CMA-ES on {r['first_batch']} plants" if r.get("first_batch") else "")
             + ("/keep state" if r.get("keep_state") else "")
             + (f"/line search {','.join(f'{c:g}' for c in r['line_search'])}" if r.get("line_search") else ""))
@@ -557,6 +562,9 @@ def cmd_report(args: argparse.Namespace) -> None:
         "from one extra forward pass per iteration inside the budget."
         + (" Rows `adam/.../reject F` run with the excursion safeguard `tune.Gradient(reject=F)` (docs/methods.md)."
            if any(r.get("reject") for r in rows) else "")
+        + (" Rows `.../schedule N` decay Adam's learning rate over N iterations instead of the default 100 "
+           "(`tune.make_optimizer(lr, iters=N)`: warmup over the first 10 %, then cosine to lr/20)."
+           if any(r.get("schedule") for r in rows) else "")
         + (" Rows `.../line search C1,…,CK` move along the optimiser's step by the cheapest of its K multiples that "
            "lowers the exact training cost, all K evaluated as one batch (`tune.Gradient(line_search=...)` of commit "
            "78f7a42, not kept: docs/methods.md)." if any(r.get("line_search") for r in rows) else "")
@@ -686,6 +694,9 @@ def main() -> None:
                    help="adam, cmaes+adam only: gradient of the smoothed surrogate (tune.Gradient.smooth_vdot, smooth_chat)")
     r.add_argument("--reject", type=float, default=None,
                    help="adam, cmaes+adam only: the excursion safeguard's factor (tune.Gradient.reject)")
+    r.add_argument("--schedule-iters", type=int, default=None,
+                   help="adam, cmaes+adam only: the learning-rate schedule's length in Adam iterations "
+                        "(tune.make_optimizer; default 100)")
     r.add_argument("--switch", type=int, default=20,
                    help="cmaes+adam, cmaes+lbfgs: CMA-ES generations before the gradient method starts from its best "
                         "design (tune.Switch)")

@@ -8,7 +8,7 @@ CMA-ES and the ES are also seeded with the draw; cmaes+adam and cmaes+lbfgs swit
 generations), for
 ``--budget`` seconds of wall time in iterations (compilation excluded and recorded apart:
 ``tune.optimize(..., budget_s=)``).  The best design is then evaluated on two independent held-out
-samples (``--heldout-n`` plants each, seeds 1000 and 2000, 50 s at the default step, default
+samples (``--heldout-n`` plants each, seeds 1000 and 2000 unless ``--heldout-seeds``, 50 s at the default step, default
 cost): mean cost, RMS z1 ÷ the paper gains' RMS z1 on the same plants, share with max|v| <= 25,
 p99 of max|v|.
 
@@ -62,6 +62,7 @@ def key(spec: dict) -> str:
             + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else "")
             + (f"|r{spec['reject']:g}" if spec.get("reject") else "")
             + (f"|n{spec['schedule']}" if spec.get("schedule") else "")
+            + (f"|h{','.join(map(str, spec['heldout_seeds']))}" if spec.get("heldout_seeds") else "")
             + (f"|g{spec['grad_dt']:g}" if spec.get("grad_dt") else "")
             + (f"|x{spec['switch']}" if spec.get("switch") else "")
             + (f"|m{spec['v_limit']:g}" if spec.get("v_limit") else "")
@@ -192,7 +193,7 @@ def run_one(spec: dict) -> dict:
     ev = scenario.as_float(presets.yue2017())
     t0 = time.perf_counter()
     row["heldout"] = {}
-    for seed in HELDOUT_SEEDS:
+    for seed in spec.get("heldout_seeds", HELDOUT_SEEDS):
         m, _ = heldout_metrics(space, st.best_u, ev, spec["heldout_n"], seed, paper_rms(ev, spec["heldout_n"], seed))
         row["heldout"][str(seed)] = m
     row["heldout_wall_s"] = time.perf_counter() - t0
@@ -217,6 +218,7 @@ def parse_grid(text: str) -> dict[str, list[float]]:
 def specs(args: argparse.Namespace) -> list[dict]:
     grid = parse_grid(args.grid)
     smooth = [float(x) for x in args.smooth.split(",")] if args.smooth else None
+    seeds = [int(x) for x in args.heldout_seeds.split(",")]
     out = []
     for rung, method, draw in itertools.product(args.rungs.split(","), args.methods.split(","),
                                                 [int(d) for d in args.draws.split(",")]):
@@ -228,6 +230,7 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         **({"smooth": smooth} if smooth and method in ADAM else {}),
                         **({"reject": args.reject} if args.reject and method in ADAM else {}),
                         **({"schedule": args.schedule_iters} if args.schedule_iters and method in ADAM else {}),
+                        **({"heldout_seeds": seeds} if seeds != list(HELDOUT_SEEDS) else {}),
                         **({"switch": args.switch} if method in SWITCHED else {}),
                         **({"v_limit": args.v_limit} if args.v_limit else {}),
                         **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
@@ -438,8 +441,16 @@ def cmd_gap(args: argparse.Namespace) -> None:
 
 
 def load(path: Path | None = None) -> list[dict]:
+    """The stored runs; HELDOUT_SEEDS becomes their held-out samples' seeds (one set per runs file)."""
+    global HELDOUT_SEEDS
     path = path or RUNS
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    seeds = {tuple(int(k) for k in r["heldout"]) for r in rows}
+    if len(seeds) > 1:
+        raise SystemExit(f"{path} mixes held-out samples {sorted(seeds)}: use one --tag per set of --heldout-seeds")
+    if seeds:
+        (HELDOUT_SEEDS,) = seeds
+    return rows
 
 
 def best_at(curve: list, t: float) -> float:
@@ -595,7 +606,8 @@ def cmd_report(args: argparse.Namespace) -> None:
     lines += ["", "### Chosen setting per method: training and held-out (medians over draws; IQR in brackets)", "",
               "The setting is the grid value with the lowest training cost on draw 0 (the same rule for every method).",
               "",
-              "| d | budget s | method | runs | best train cost [IQR] | held-out cost (seed 1000 / 2000) | "
+              "| d | budget s | method | runs | best train cost [IQR] | "
+              f"held-out cost (seed {' / '.join(map(str, HELDOUT_SEEDS))}) | "
               "RMS z1 ÷ paper | share max\\|v\\| ≤ 25 | p99 max\\|v\\| |",
               "|---|---|---|---|---|---|---|---|---|"]
     for (_, budget, method), rs in sorted(ch.items(), key=_order):
@@ -686,6 +698,8 @@ def main() -> None:
     r.add_argument("--horizon", type=float, default=5.0)
     r.add_argument("--dt", type=float, default=5e-4)
     r.add_argument("--heldout-n", type=int, default=64)
+    r.add_argument("--heldout-seeds", default=",".join(map(str, HELDOUT_SEEDS)),
+                   help="seeds of the two held-out samples (default: 1000,2000)")
     r.add_argument("--objective", default="log",
                    help="gradient objective of adam/lbfgs/cmaes+adam/cmaes+lbfgs (tune.OBJECTIVES)")
     r.add_argument("--window", type=float, default=None,

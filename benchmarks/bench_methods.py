@@ -62,6 +62,7 @@ def key(spec: dict) -> str:
             + (f"|s{spec['smooth'][0]:g},{spec['smooth'][1]:g}" if spec.get("smooth") else "")
             + (f"|r{spec['reject']:g}" if spec.get("reject") else "")
             + (f"|n{spec['schedule']}" if spec.get("schedule") else "")
+            + (f"|k{spec['curriculum'][0]:g},{spec['curriculum'][1]}" if spec.get("curriculum") else "")
             + (f"|h{','.join(map(str, spec['heldout_seeds']))}" if spec.get("heldout_seeds") else "")
             + (f"|g{spec['grad_dt']:g}" if spec.get("grad_dt") else "")
             + (f"|x{spec['switch']}" if spec.get("switch") else "")
@@ -180,6 +181,11 @@ def run_one(spec: dict) -> dict:
     if spec["method"] == "cmaes+lbfgs":  # a benchmark-only variant (measured, not kept in the library)
         after, first_batch = kw.pop("after"), kw.pop("first_batch", None)
         method = tune.Switch(tune.CMAES(seed=kw.pop("seed")), tune.LBFGS(**kw), after, first_batch)
+    elif spec.get("curriculum"):  # a horizon curriculum (benchmark only): Adam over the first W s for K iterations,
+        w_s, k = spec["curriculum"]  # then over the whole horizon, from the best design so far, with a fresh state
+        seed, after = kw.pop("seed"), kw.pop("after")
+        first = tune.Switch(tune.CMAES(seed=seed), tune.make_method("adam", **kw, horizon=w_s), after)
+        method = tune.Switch(first, tune.make_method("adam", **kw), after + k)
     else:
         method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, training_weights(spec), iters=10**9, patience=10**9, method=method,
@@ -219,6 +225,7 @@ def specs(args: argparse.Namespace) -> list[dict]:
     grid = parse_grid(args.grid)
     smooth = [float(x) for x in args.smooth.split(",")] if args.smooth else None
     seeds = [int(x) for x in args.heldout_seeds.split(",")]
+    curriculum = [float(args.curriculum.split(",")[0]), int(args.curriculum.split(",")[1])] if args.curriculum else None
     out = []
     for rung, method, draw in itertools.product(args.rungs.split(","), args.methods.split(","),
                                                 [int(d) for d in args.draws.split(",")]):
@@ -231,6 +238,7 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         **({"reject": args.reject} if args.reject and method in ADAM else {}),
                         **({"schedule": args.schedule_iters} if args.schedule_iters and method in ADAM else {}),
                         **({"heldout_seeds": seeds} if seeds != list(HELDOUT_SEEDS) else {}),
+                        **({"curriculum": curriculum} if curriculum and method == "cmaes+adam" else {}),
                         **({"switch": args.switch} if method in SWITCHED else {}),
                         **({"v_limit": args.v_limit} if args.v_limit else {}),
                         **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
@@ -486,6 +494,7 @@ def label(r: dict) -> str:
             + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else "")
             + (f"/reject {r['reject']:g}" if r.get("reject") else "")
             + (f"/schedule {r['schedule']}" if r.get("schedule") else "")
+            + (f"/first {r['curriculum'][1]} over {r['curriculum'][0]:g} s" if r.get("curriculum") else "")
             + (f"/CMA-ES on {r['first_batch']} plants" if r.get("first_batch") else "")
             + ("/keep state" if r.get("keep_state") else "")
             + (f"/line search {','.join(f'{c:g}' for c in r['line_search'])}" if r.get("line_search") else ""))
@@ -573,6 +582,10 @@ def cmd_report(args: argparse.Namespace) -> None:
         "from one extra forward pass per iteration inside the budget."
         + (" Rows `adam/.../reject F` run with the excursion safeguard `tune.Gradient(reject=F)` (docs/methods.md)."
            if any(r.get("reject") for r in rows) else "")
+        + (" Rows `.../first K over W s` run a horizon curriculum: Adam's first K iterations take the gradient over "
+           "the first W s of the training horizon (`tune.Gradient(horizon=W)`, the cost reported still the whole "
+           "horizon's), then a fresh Adam over the whole horizon from the best design so far (a second `tune.Switch`)."
+           if any(r.get("curriculum") for r in rows) else "")
         + (" Rows `.../schedule N` decay Adam's learning rate over N iterations instead of the default 100 "
            "(`tune.make_optimizer(lr, iters=N)`: warmup over the first 10 %, then cosine to lr/20)."
            if any(r.get("schedule") for r in rows) else "")
@@ -711,6 +724,9 @@ def main() -> None:
     r.add_argument("--schedule-iters", type=int, default=None,
                    help="adam, cmaes+adam only: the learning-rate schedule's length in Adam iterations "
                         "(tune.make_optimizer; default 100)")
+    r.add_argument("--curriculum", default=None, metavar="W,K",
+                   help="cmaes+adam only: a horizon curriculum, Adam's first K iterations over the first W s of the "
+                        "horizon (tune.Gradient.horizon), then over the whole of it from the best design (tune.Switch)")
     r.add_argument("--switch", type=int, default=20,
                    help="cmaes+adam, cmaes+lbfgs: CMA-ES generations before the gradient method starts from its best "
                         "design (tune.Switch)")

@@ -1179,7 +1179,16 @@ def third_order_uncertainty() -> Uncertainty:
 
 
 PRESET_UNCERTAINTY: dict[str, Callable[[], Uncertainty]] = {
-    "yue2017": default_uncertainty, "third_order": third_order_uncertainty}
+    "yue2017": default_uncertainty, "yue2017-literal": default_uncertainty, "third_order": third_order_uncertainty}
+
+
+def preset_uncertainty(name: str) -> Uncertainty:
+    """The default study around preset ``name`` (:data:`PRESET_UNCERTAINTY`; ``yue2017-literal`` has
+    yue2017's plant, so its study); ValueError for a preset without one."""
+    if name not in PRESET_UNCERTAINTY:
+        raise ValueError(f"no default uncertainty for preset {name!r} (presets with one: "
+                         f"{', '.join(sorted(PRESET_UNCERTAINTY))}); give one explicitly")
+    return PRESET_UNCERTAINTY[name]()
 
 
 def loop_metrics(res: sim.Result, cfg: Any) -> dict[str, Array]:

@@ -339,11 +339,11 @@ def scenario_for(settings: Mapping[str, Any], dt: float, t_final: float, seed: i
     return scenario.as_float(sc)
 
 
-def sample_plants(sc: Any, n: int, seed: int, what: str, corners: bool = False) -> Any:
-    """n perturbed plants of ``sc`` (montecarlo.default_uncertainty), validated; ``corners``: the first
-    2**k start at the corners of the initial state's box (montecarlo.with_corners)."""
-    unc = montecarlo.default_uncertainty()
+def sample_plants(sc: Any, n: int, seed: int, what: str, corners: bool = False, preset: str = "yue2017") -> Any:
+    """n perturbed plants of ``sc`` (the preset's default study, montecarlo.preset_uncertainty), validated;
+    ``corners``: the first 2**k start at the corners of the initial state's box (montecarlo.with_corners)."""
     try:
+        unc = montecarlo.preset_uncertainty(preset)
         unc.validate(sc)
         batch = montecarlo.sample(sc, unc, jnp.arange(n), seed)
         if corners:
@@ -466,7 +466,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
 
     say(f"training batch: {batch_n} perturbed '{preset}' plants (seed {seed}), horizon {settings['horizon']:g} s, "
         f"dt {settings['dt']:g} s ({train_sc.config.steps} RK4 steps)")
-    train_b = sample_plants(train_sc, batch_n, seed, "training batch", bool(settings.get("corners")))
+    train_b = sample_plants(train_sc, batch_n, seed, "training batch", bool(settings.get("corners")), preset)
 
     if ck is not None:
         try:
@@ -553,7 +553,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
     say(f"evaluating on the training batch and on {ev.batch} held-out plants "
         f"(seed {eval_seed}, horizon {ev.horizon:g} s, dt {eval_dt:g} s) ...")
     eval_sc = scenario_for(settings, eval_dt, ev.horizon, eval_seed, "evaluation scenario")
-    heldout = sample_plants(eval_sc.replace(gains=base_gains), ev.batch, eval_seed, "held-out batch")
+    heldout = sample_plants(eval_sc.replace(gains=base_gains), ev.batch, eval_seed, "held-out batch", preset=preset)
     # each design's u in the gain space; the batches carry the starting gains (the untuned fields).
     # With --init the paper's gains differ from them in untuned fields too: None = evaluate the
     # paper's gains as they are, on batches carrying them
@@ -624,7 +624,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
     # ---- gains.json ---------------------------------------------------------------------------
     all_settings = dict(settings, iters=iters, eval_horizon=ev.horizon, eval_dt=eval_dt, eval_batch=ev.batch,
                         eval_seed=eval_seed, baseline=ev.baseline,
-                        uncertainty=montecarlo.default_uncertainty().to_dict(), out=str(out),
+                        uncertainty=montecarlo.preset_uncertainty(preset).to_dict(), out=str(out),
                         bounds={n: list(space.bound(n)) if n in controllers.ALL_BOUNDS else
                                 (list(tune.RULE_WIDTH_BOUNDS) if n.startswith("rules") else None)
                                 for n in space.names})

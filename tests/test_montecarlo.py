@@ -560,6 +560,22 @@ TINY_STUDY = ["--n", "4", "--chunk", "4", "--t-final", str(T_FINAL), "--dt", str
               "--keep-worst", "1", "--keep-random", "2", "-q"]
 
 
+def test_each_preset_has_a_default_study_and_the_cli_uses_it(tmp_path):
+    """montecarlo.preset_uncertainty gives every preset a study that validates against it (yue2017-literal:
+    yue2017's); an unknown name is refused by name; the CLI's default is the preset's own."""
+    from jaxdsc import presets
+
+    for name in (*presets.PRESETS, "yue2017-literal"):
+        mc.preset_uncertainty(name).validate(presets.get(name))
+    assert mc.preset_uncertainty("yue2017").to_dict() == UNC.to_dict()
+    with pytest.raises(ValueError, match="'nope'"):
+        mc.preset_uncertainty("nope")
+    cli = _cli()
+    assert cli.main(["--preset", "third_order", *TINY_STUDY, "--out", str(tmp_path / "t3")]) == 0
+    doc = json.loads((tmp_path / "t3" / "summary.json").read_text())
+    assert doc["study"]["uncertainty"] == mc.third_order_uncertainty().to_dict()
+
+
 def test_cli_refuses_a_second_writer(tmp_path, capsys):
     """While another process writes --out, a second study is refused by name (before it touches a file);
     the lock dies with its holder, even by kill -9."""

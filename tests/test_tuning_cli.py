@@ -307,6 +307,22 @@ def test_controller_option_tunes_that_controller(tmp_path: Path, controller: str
     assert "controller" in capsys.readouterr().err
 
 
+def test_third_order_preset_trains_on_its_own_uncertainty(tmp_path: Path) -> None:
+    """--preset third_order samples its training and held-out plants from that preset's default study
+    (montecarlo.preset_uncertainty; yue2017's names leaves third_order lacks) and records it in gains.json.
+    (Not the default --tune: third_order's K3 = 125 lies outside K's tuning bounds, and that is refused.)"""
+    out = tmp_path / "t3"
+    args = ["--preset", "third_order", "--method", "cmaes", "--popsize", "4", "--horizon", "0.2", "--dt", "5e-4",
+            "--batch", "2", "--eval-horizon", "0.2", "--eval-batch", "2", "--iters", "2", "-q", "--tune", "lam,tau,rules"]
+    assert cli.main([*args, "--out", str(out)]) == 0
+    doc = _json(out / "gains.json")
+    from jaxdsc import montecarlo
+
+    assert doc["preset"] == "third_order"
+    assert doc["settings"]["uncertainty"] == montecarlo.third_order_uncertainty().to_dict()
+    assert np.isfinite(doc["costs"]["heldout"]["tuned"]["cost"])
+
+
 def test_a_second_writer_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """One writer per --out: while the folder's lock is held, a run is refused before it writes."""
     from jaxdsc._io import lock_dir

@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description=(
             "Monte Carlo robustness study: simulate n perturbed closed loops (uncertainty spec: "
-            "--uncertainty, default jaxdsc.montecarlo.default_uncertainty()) for the preset's paper gains "
+            "--uncertainty, default the preset's: jaxdsc.montecarlo.preset_uncertainty) for the preset's paper gains "
             "and, with --gains, the tuned gains on the same samples; write per-sample metrics (NPZ), "
             "summary.json and figures (tracking-error envelopes, metric histograms, metric vs the most "
             "influential parameter).  Resumable (--resume) from the checkpoint written after every chunk."
@@ -209,7 +209,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"{PROG}: warning: --gains {args.gains} lacks {', '.join(design.filled)}: "
                       f"taken from the preset {args.preset!r} (recorded in summary.json)", file=sys.stderr)
             designs["tuned"], filled = design.gains, design.filled
-        unc = mc.Uncertainty.load(str(args.uncertainty)) if args.uncertainty else mc.default_uncertainty()
+        unc = mc.Uncertainty.load(str(args.uncertainty)) if args.uncertainty else mc.preset_uncertainty(args.preset)
     except (ValueError, OSError) as e:
         return fail(str(e))
 
@@ -293,10 +293,7 @@ def _study(args: argparse.Namespace, sc: Any, designs: dict[str, Any], unc: Any,
     except ValueError as e:
         if state is not None and str(e).startswith("state"):  # montecarlo.run refused the checkpoint
             return fail(f"{ckpt}: {e}; use --force to start over")
-        hint = ""
-        if args.uncertainty is None and "uncertainty path" in str(e):
-            hint = " (the default uncertainty is written for the yue2017 preset; give one with --uncertainty FILE)"
-        return fail(f"{e}{hint}")
+        return fail(str(e))
     finally:
         if bar is not None:
             bar.close()

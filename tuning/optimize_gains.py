@@ -94,8 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
             "Tune the design of a controller (default: the paper's adaptive fuzzy DSC, its gains, observer gain K "
             "and rule base; --controller backstepping or pid) by CMA-ES "
             "(default) or by gradient descent (optax Adam) on the closed-loop cost over a batch of perturbed plants "
-            "(jaxdsc.montecarlo.default_uncertainty), then compare the paper's and the tuned gains on the "
-            "training batch and on held-out perturbed plants."
+            "(the preset's default study, jaxdsc.montecarlo.preset_uncertainty), then compare the paper's and the "
+            "tuned gains on the training batch and on held-out perturbed plants."
         ),
         epilog=(
             f"Files written into DIR (all atomically): {CHECKPOINT} (resumable state, after every iteration), "

@@ -98,7 +98,7 @@ def plants(sc, n: int, seed: int, corners: bool | str | None = None):  # noqa: A
     sample; ``corners`` True: the first four at the corners of the initial state's box (runs.sample_plants)."""
     from jaxdsc import runs
 
-    return runs.sample_plants(sc, n, seed, "plants", corners is True)
+    return runs.sample_plants(sc, n, seed, "plants", corners is True, preset="yue2017")
 
 
 def training_weights(spec: dict):  # noqa: ANN201
@@ -225,7 +225,22 @@ def specs(args: argparse.Namespace) -> list[dict]:
     grid = parse_grid(args.grid)
     smooth = [float(x) for x in args.smooth.split(",")] if args.smooth else None
     seeds = [int(x) for x in args.heldout_seeds.split(",")]
-    curriculum = [float(args.curriculum.split(",")[0]), int(args.curriculum.split(",")[1])] if args.curriculum else None
+    if len(seeds) != 2 or seeds[0] == seeds[1]:
+        raise SystemExit(f"--heldout-seeds takes two different seeds A,B (got {args.heldout_seeds!r})")
+    curriculum = None
+    if args.curriculum:
+        w_s, _, k = args.curriculum.partition(",")
+        try:
+            curriculum = [float(w_s), int(k)]
+        except ValueError:
+            curriculum = None
+        if curriculum is None or not (0 < curriculum[0] < args.horizon and curriculum[1] >= 1):
+            raise SystemExit(f"--curriculum takes W,K with 0 < W < --horizon {args.horizon:g} s and K >= 1 "
+                             f"(got {args.curriculum!r})")
+        if args.window or args.first_batch or "cmaes+adam" not in args.methods.split(","):
+            raise SystemExit("--curriculum applies to cmaes+adam alone, without --window or --first-batch")
+    if args.schedule_iters is not None and args.schedule_iters < 1:
+        raise SystemExit(f"--schedule-iters must be >= 1 (got {args.schedule_iters})")
     out = []
     for rung, method, draw in itertools.product(args.rungs.split(","), args.methods.split(","),
                                                 [int(d) for d in args.draws.split(",")]):
@@ -251,6 +266,9 @@ def cmd_run(args: argparse.Namespace) -> None:
     if args.startup_weight is not None and args.corners != "startup":
         raise SystemExit("--startup-weight needs --corners startup")
     todo = [s for s in specs(args) if key(s) not in done_keys()]
+    stored = {tuple(int(k) for k in r["heldout"]) for r in load()}
+    if todo and stored - {tuple(todo[0].get("heldout_seeds", HELDOUT_SEEDS))}:
+        raise SystemExit(f"{RUNS} holds runs scored on held-out seeds {sorted(stored)}: give this comparison its own --tag")
     print(f"{len(todo)} run(s) to do", flush=True)
     cores = [int(c) for c in args.cores.split(",")][: args.jobs]
     running: dict[int, tuple[subprocess.Popen, dict]] = {}
@@ -305,7 +323,7 @@ def cmd_reeval(args: argparse.Namespace) -> None:
         u = best_design(r)
         t0 = time.perf_counter()
         new = {str(seed): heldout_metrics(space, u, ev, r["heldout_n"], seed, paper_rms(ev, r["heldout_n"], seed))[0]
-               for seed in HELDOUT_SEEDS}
+               for seed in r.get("heldout_seeds", HELDOUT_SEEDS)}
         rows[i] = dict(r, heldout=new, heldout_smooth=r["heldout"], heldout_cost="exact", rescored_on=on)
         atomic_write_text(RUNS, "".join(json.dumps(x) + "\n" for x in rows))
         print(f"{i + 1}/{len(rows)} {r['key']}: held-out {[round(v['cost'], 4) for v in r['heldout'].values()]} -> "
@@ -429,7 +447,7 @@ def cmd_gap(args: argparse.Namespace) -> None:
                 fresh[r["dt"], r["horizon"]] = plants(sc, args.n, args.seed)
             fr = cost(u, space.explicit(fresh[r["dt"], r["horizon"]]), w)[1]
             row = (float(np.mean(tr["cost"])), float(np.mean(fr["cost"])),
-                   float(np.mean([r["heldout"][str(s)]["cost"] for s in HELDOUT_SEEDS])))
+                   float(np.mean([h["cost"] for h in r["heldout"].values()])))
             med.setdefault((rung, budget, r["batch"], r["horizon"], lab), []).append(row)
             print(f"| {r['d']} | {lab} | {r['batch']} × {r['horizon']:g} | {r['draw']} | {row[0]:.4g} | {row[1]:.4g} "
                   f"| {np.percentile(np.where(fr['diverged'], np.inf, fr['max_v']), 99):.1f} | {row[2]:.4g} |", flush=True)
@@ -449,15 +467,12 @@ def cmd_gap(args: argparse.Namespace) -> None:
 
 
 def load(path: Path | None = None) -> list[dict]:
-    """The stored runs; HELDOUT_SEEDS becomes their held-out samples' seeds (one set per runs file)."""
-    global HELDOUT_SEEDS
+    """The stored runs (SystemExit if they were scored on different held-out samples: one pair per runs file)."""
     path = path or RUNS
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
     seeds = {tuple(int(k) for k in r["heldout"]) for r in rows}
     if len(seeds) > 1:
         raise SystemExit(f"{path} mixes held-out samples {sorted(seeds)}: use one --tag per set of --heldout-seeds")
-    if seeds:
-        (HELDOUT_SEEDS,) = seeds
     return rows
 
 
@@ -552,6 +567,7 @@ def cmd_report(args: argparse.Namespace) -> None:
         raise SystemExit(f"no runs in {RUNS}")
     if len({(r.get("corners"), r.get("startup_weight")) for r in rows}) > 1:
         raise SystemExit(f"{RUNS} mixes runs with different --corners or --startup-weight: give them separate tags")
+    seeds = list(rows[0]["heldout"])  # the held-out samples' seeds (one pair per runs file: load)
     ch = chosen(rows)
     lines = [
         "## Methods: gradient vs CMA-ES at equal wall time (`bench_methods.py"
@@ -617,10 +633,11 @@ def cmd_report(args: argparse.Namespace) -> None:
                      f"{fmt(np.median([final(r) for r in rs]))} | {np.median([r['iters'] for r in rs]):.0f} | "
                      f"{np.median([r['compile_s'] for r in rs]):.0f} |")
     lines += ["", "### Chosen setting per method: training and held-out (medians over draws; IQR in brackets)", "",
-              "The setting is the grid value with the lowest training cost on draw 0 (the same rule for every method).",
+              "The setting is the grid value with the lowest training cost on the first draw (the same rule for every "
+              "method).",
               "",
               "| d | budget s | method | runs | best train cost [IQR] | "
-              f"held-out cost (seed {' / '.join(map(str, HELDOUT_SEEDS))}) | "
+              f"held-out cost (seed {' / '.join(seeds)}) | "
               "RMS z1 ÷ paper | share max\\|v\\| ≤ 25 | p99 max\\|v\\| |",
               "|---|---|---|---|---|---|---|---|---|"]
     for (_, budget, method), rs in sorted(ch.items(), key=_order):
@@ -628,7 +645,7 @@ def cmd_report(args: argparse.Namespace) -> None:
         q1, q3 = np.percentile(bc, [25, 75])
 
         def med(field: str, rs: list = rs) -> str:
-            return " / ".join(fmt(np.median([r["heldout"][str(s)][field] for r in rs])) for s in HELDOUT_SEEDS)
+            return " / ".join(fmt(np.median([r["heldout"][s][field] for r in rs])) for s in seeds)
 
         lines.append(f"| {rs[0]['d']} | {budget:g} | {method} ({HYPER[rs[0]['method']]}={rs[0]['hyper']:g}) | {len(rs)} | "
                      f"{fmt(np.median(bc))} [{fmt(q1)}, {fmt(q3)}] | {med('cost')} | {med('rms_vs_paper')} | "
@@ -650,7 +667,7 @@ def cmd_report(args: argparse.Namespace) -> None:
             continue
 
         def pooled(rs: list) -> float:
-            return float(np.median([r["heldout"][str(sd)]["cost"] for r in rs for sd in HELDOUT_SEEDS]))
+            return float(np.median([h["cost"] for r in rs for h in r["heldout"].values()]))
 
         def row(g: list, c: list, when: str, held: str) -> str:
             s, target = speedup(g, c)
@@ -677,6 +694,7 @@ def plot(ch: dict) -> None:
     keys = sorted({(k[0], k[1]) for k in ch}, key=lambda k: (int(k[0][1:]), k[1]))
     fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
     for ax, (rung, budget) in zip(axes[0], keys, strict=True):
+        ends, early = [], []
         for (rung_, budget_, method), rs in sorted(ch.items()):
             if (rung_, budget_) != (rung, budget):
                 continue
@@ -687,17 +705,22 @@ def plot(ch: dict) -> None:
             if len(rs) > 1:
                 ax.fill_between(t, np.percentile(c, 25, axis=0), np.percentile(c, 75, axis=0), alpha=0.2,
                                 color=line.get_color())
+            ends.append(med[-1])
+            early.append(med[len(t) // 7])  # the median at about 15 % of the budget
         ax.set_yscale("log")
+        lo, hi = 0.8 * min(ends), max(early)
+        if np.isfinite(hi) and hi > lo:  # the part of the curves that tells the methods apart
+            ax.set_ylim(lo, hi)
         ax.set_title(f"d = {LADDER_D.get(rung, rung)}, budget {budget:g} s")
         ax.set_xlabel("wall time in iterations (s)")
         ax.set_ylabel("best training cost")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
     fig.tight_layout()
     FIG.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(FIG, dpi=110)
+    fig.savefig(FIG, dpi=110, bbox_inches="tight")
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tag", default=None, help="a separate comparison: its own runs file, RESULTS.md section, figure")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -711,8 +734,8 @@ def main() -> None:
     r.add_argument("--horizon", type=float, default=5.0)
     r.add_argument("--dt", type=float, default=5e-4)
     r.add_argument("--heldout-n", type=int, default=64)
-    r.add_argument("--heldout-seeds", default=",".join(map(str, HELDOUT_SEEDS)),
-                   help="seeds of the two held-out samples (default: 1000,2000)")
+    r.add_argument("--heldout-seeds", default=",".join(map(str, HELDOUT_SEEDS)), metavar="A,B",
+                   help="seeds of the two held-out samples (default: 1000,2000; one pair per --tag)")
     r.add_argument("--objective", default="log",
                    help="gradient objective of adam/lbfgs/cmaes+adam/cmaes+lbfgs (tune.OBJECTIVES)")
     r.add_argument("--window", type=float, default=None,
@@ -760,7 +783,11 @@ def main() -> None:
     gp.add_argument("--rung", default=None, help="only this rung (default: all)")
     gp.add_argument("--n", type=int, default=64, help="plants in the fresh sample")
     gp.add_argument("--seed", type=int, default=1000, help="its seed (default: the first held-out sample's plants)")
-    args = ap.parse_args()
+    return ap
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     use_tag(args.tag)
     if args.cmd == "run":
         cmd_run(args)

@@ -339,8 +339,8 @@ def scenario_for(settings: Mapping[str, Any], dt: float, t_final: float, seed: i
     return scenario.as_float(sc)
 
 
-def sample_plants(sc: Any, n: int, seed: int, what: str, corners: bool = False, preset: str = "yue2017") -> Any:
-    """n perturbed plants of ``sc`` (the preset's default study, montecarlo.preset_uncertainty), validated;
+def sample_plants(sc: Any, n: int, seed: int, what: str, corners: bool = False, *, preset: str) -> Any:
+    """n perturbed plants of ``sc`` (preset ``preset``'s default study, montecarlo.preset_uncertainty), validated;
     ``corners``: the first 2**k start at the corners of the initial state's box (montecarlo.with_corners)."""
     try:
         unc = montecarlo.preset_uncertainty(preset)
@@ -466,7 +466,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
 
     say(f"training batch: {batch_n} perturbed '{preset}' plants (seed {seed}), horizon {settings['horizon']:g} s, "
         f"dt {settings['dt']:g} s ({train_sc.config.steps} RK4 steps)")
-    train_b = sample_plants(train_sc, batch_n, seed, "training batch", bool(settings.get("corners")), preset)
+    train_b = sample_plants(train_sc, batch_n, seed, "training batch", bool(settings.get("corners")), preset=preset)
 
     if ck is not None:
         try:

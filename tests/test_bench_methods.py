@@ -1,5 +1,6 @@
-"""benchmarks/bench_methods.py's headline arithmetic on hand-made cost-vs-time curves: S(d) from the
-median curves, and a run read as if it had stopped at an earlier budget."""
+"""benchmarks/bench_methods.py without running it: the headline arithmetic on hand-made cost-vs-time curves
+(S(d) from the median curves, a run read as if it had stopped at an earlier budget), and the runs' keys and
+the refusals of the run options."""
 
 from __future__ import annotations
 
@@ -27,3 +28,31 @@ def test_speedup_and_cut():
     assert bm.speedup(bm.cut(grad, 50), bm.cut(cma, 50)) == (pytest.approx(10 / 10), 4.0)
     assert bm.final(bm.cut(grad, 30)[2]) == 3.0 and bm.final(grad[2]) == 0.5
     assert bm.speedup([_run([(10, 9.0)])], cma)[0] == 0.0  # never reached: S = 0
+
+
+def _specs(*argv: str) -> list[dict]:
+    return bm.specs(bm.build_parser().parse_args(["run", "--rungs", "d125", "--draws", "0", *argv]))
+
+
+def test_run_options_name_their_runs_and_bad_combinations_are_refused(tmp_path):
+    """A run's key (which a rerun skips) is unchanged by the options' defaults and changed by each option; a
+    curriculum or held-out seeds that cannot apply are refused before any run starts; a runs file scored on
+    two pairs of held-out samples is refused."""
+    base = _specs("--methods", "cmaes+adam", "--horizon", "10")[0]
+    assert bm.key(base) == "d125|cmaes+adam|1.0|0|60.0|8|10.0|0.0005|64|log|x20"
+    for opt, suffix in ((["--schedule-iters", "40"], "|n40"), (["--heldout-seeds", "3000,4000"], "|h3000,4000"),
+                        (["--curriculum", "5,20"], "|k5,20")):
+        s = _specs("--methods", "cmaes+adam", "--horizon", "10", *opt)[0]
+        assert suffix in bm.key(s) and bm.key(s).replace(suffix, "") == bm.key(base)
+    assert bm.label(_specs("--methods", "cmaes+adam", "--horizon", "10", "--curriculum", "5,20")[0]).endswith(
+        "/first 20 over 5 s")
+    for bad in (["--curriculum", "5"], ["--curriculum", "10,20"], ["--curriculum", "5,0"],
+                ["--curriculum", "5,20", "--window", "2"], ["--heldout-seeds", "3000"], ["--schedule-iters", "0"]):
+        with pytest.raises(SystemExit):
+            _specs("--methods", "cmaes+adam", "--horizon", "10", *bad)
+    with pytest.raises(SystemExit):
+        _specs("--methods", "cmaes", "--curriculum", "1,5")
+    runs = tmp_path / "runs.jsonl"
+    runs.write_text('{"key": "a", "heldout": {"1000": {}, "2000": {}}}\n{"key": "b", "heldout": {"3000": {}, "4000": {}}}\n')
+    with pytest.raises(SystemExit, match="held-out samples"):
+        bm.load(runs)

@@ -309,7 +309,7 @@ def test_controller_option_tunes_that_controller(tmp_path: Path, controller: str
 
 def test_third_order_preset_trains_on_its_own_uncertainty(tmp_path: Path) -> None:
     """--preset third_order samples its training and held-out plants from that preset's default study
-    (montecarlo.preset_uncertainty; yue2017's names leaves third_order lacks) and records it in gains.json.
+    (montecarlo.preset_uncertainty; yue2017's study names leaves that third_order lacks) and records it in gains.json.
     (Not the default --tune: third_order's K3 = 125 lies outside K's tuning bounds, and that is refused.)"""
     out = tmp_path / "t3"
     args = ["--preset", "third_order", "--method", "cmaes", "--popsize", "4", "--horizon", "0.2", "--dt", "5e-4",
@@ -355,8 +355,9 @@ def test_corners_option_puts_the_first_training_plants_at_the_initial_states_cor
     assert cli._train_settings(cli.build_parser().parse_args(["--corners"]))["corners"] is True
     assert "corners" not in cli._train_settings(cli.build_parser().parse_args([])) and "corners" in runs.TRAIN_KEYS
     sc = jaxdsc.presets.yue2017(t_final=0.2, dt=1e-3)
-    batch = runs.sample_plants(sc, 6, 3, "training batch", corners=True)
+    batch = runs.sample_plants(sc, 6, 3, "training batch", corners=True, preset="yue2017")
     np.testing.assert_allclose(np.asarray(batch.x0)[:4], montecarlo.corners(sc, montecarlo.default_uncertainty()))
-    np.testing.assert_array_equal(np.asarray(batch.x0)[4:], np.asarray(runs.sample_plants(sc, 6, 3, "t").x0)[4:])
+    plain = runs.sample_plants(sc, 6, 3, "t", preset="yue2017")
+    np.testing.assert_array_equal(np.asarray(batch.x0)[4:], np.asarray(plain.x0)[4:])
     assert cli.main([*TINY, "--iters", "1", "--corners", "--out", str(tmp_path / "c")]) == 2
     assert "training batch: with_corners: the batch needs at least 4 loops" in capsys.readouterr().err

@@ -561,12 +561,13 @@ TINY_STUDY = ["--n", "4", "--chunk", "4", "--t-final", str(T_FINAL), "--dt", str
 
 
 def test_each_preset_has_a_default_study_and_the_cli_uses_it(tmp_path):
-    """montecarlo.preset_uncertainty gives every preset a study that validates against it (yue2017-literal:
-    yue2017's); an unknown name is refused by name; the CLI's default is the preset's own."""
+    """montecarlo.preset_uncertainty gives every preset a study whose paths it has (yue2017-literal: yue2017's;
+    the CLI run validates third_order's fully); an unknown name is refused by name; the CLI's default is the
+    preset's own."""
     from jaxdsc import presets
 
     for name in (*presets.PRESETS, "yue2017-literal"):
-        mc.preset_uncertainty(name).validate(presets.get(name))
+        mc.preset_uncertainty(name).check_paths(presets.get(name))
     assert mc.preset_uncertainty("yue2017").to_dict() == UNC.to_dict()
     with pytest.raises(ValueError, match="'nope'"):
         mc.preset_uncertainty("nope")

@@ -183,9 +183,9 @@ def run_one(spec: dict) -> dict:
         method = tune.Switch(tune.CMAES(seed=kw.pop("seed")), tune.LBFGS(**kw), after, first_batch)
     elif spec.get("curriculum"):  # a horizon curriculum (benchmark only): Adam over the first W s for K iterations,
         w_s, k = spec["curriculum"]  # then over the whole horizon, from the best design so far, with a fresh state
-        seed, after = kw.pop("seed"), kw.pop("after")
-        first = tune.Switch(tune.CMAES(seed=seed), tune.make_method("adam", **kw, horizon=w_s), after)
-        method = tune.Switch(first, tune.make_method("adam", **kw), after + k)
+        first = tune.make_method("cmaes+adam", **kw, horizon=w_s)
+        adam = {n: v for n, v in kw.items() if n not in ("seed", "after")}
+        method = tune.Switch(first, tune.make_method("adam", **adam), first.after + k)
     else:
         method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, training_weights(spec), iters=10**9, patience=10**9, method=method,
@@ -239,6 +239,8 @@ def specs(args: argparse.Namespace) -> list[dict]:
                              f"(got {args.curriculum!r})")
         if args.window or args.first_batch or "cmaes+adam" not in args.methods.split(","):
             raise SystemExit("--curriculum applies to cmaes+adam alone, without --window or --first-batch")
+    if args.startup_weight is not None and args.corners != "startup":
+        raise SystemExit("--startup-weight needs --corners startup")
     if args.schedule_iters is not None and args.schedule_iters < 1:
         raise SystemExit(f"--schedule-iters must be >= 1 (got {args.schedule_iters})")
     out = []
@@ -263,8 +265,6 @@ def specs(args: argparse.Namespace) -> list[dict]:
 
 
 def cmd_run(args: argparse.Namespace) -> None:
-    if args.startup_weight is not None and args.corners != "startup":
-        raise SystemExit("--startup-weight needs --corners startup")
     todo = [s for s in specs(args) if key(s) not in done_keys()]
     stored = {tuple(int(k) for k in r["heldout"]) for r in load()}
     if todo and stored - {tuple(todo[0].get("heldout_seeds", HELDOUT_SEEDS))}:

@@ -102,15 +102,14 @@ def plants(sc, n: int, seed: int, corners: bool | str | None = None):  # noqa: A
 
 
 def training_weights(spec: dict):  # noqa: ANN201
-    """The training cost's weights of a run: the defaults, with M = ``v_limit`` when the run has a margin, and
-    with corners "startup" the start-up peak from the initial state's corners (``CostWeights.startup``)."""
-    from jaxdsc import montecarlo, presets, tune
+    """The training cost's weights of a run: the defaults, with M = ``v_limit`` when the run has a margin.  Runs
+    with corners "startup" ("methods-h10cs", "-h10cs8") priced a start-up term that was removed from the library
+    after them; revision b4c6910 has it."""
+    from jaxdsc import tune
 
-    kw = {"v_limit": spec["v_limit"]} if spec.get("v_limit") else {}
     if spec.get("corners") == "startup":
-        kw["startup"] = tune.startup_states(montecarlo.corners(presets.yue2017(), montecarlo.default_uncertainty()))
-        kw["startup_weight"] = spec.get("startup_weight", 1.0)
-    return tune.CostWeights(**kw)
+        raise SystemExit("runs with --corners startup need revision b4c6910 (tune.CostWeights.startup, since removed)")
+    return tune.CostWeights(**({"v_limit": spec["v_limit"]} if spec.get("v_limit") else {}))
 
 
 def best_design(r: dict) -> dict:
@@ -239,8 +238,6 @@ def specs(args: argparse.Namespace) -> list[dict]:
                              f"(got {args.curriculum!r})")
         if args.window or args.first_batch or "cmaes+adam" not in args.methods.split(","):
             raise SystemExit("--curriculum applies to cmaes+adam alone, without --window or --first-batch")
-    if args.startup_weight is not None and args.corners != "startup":
-        raise SystemExit("--startup-weight needs --corners startup")
     if args.schedule_iters is not None and args.schedule_iters < 1:
         raise SystemExit(f"--schedule-iters must be >= 1 (got {args.schedule_iters})")
     out = []
@@ -259,8 +256,7 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         **({"switch": args.switch} if method in SWITCHED else {}),
                         **({"v_limit": args.v_limit} if args.v_limit else {}),
                         **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
-                        **({"corners": True if args.corners == "batch" else args.corners} if args.corners else {}),
-                        **({"startup_weight": args.startup_weight} if args.startup_weight is not None else {})})
+                        **({"corners": True} if args.corners else {})})
     return out
 
 
@@ -328,6 +324,59 @@ def cmd_reeval(args: argparse.Namespace) -> None:
         atomic_write_text(RUNS, "".join(json.dumps(x) + "\n" for x in rows))
         print(f"{i + 1}/{len(rows)} {r['key']}: held-out {[round(v['cost'], 4) for v in r['heldout'].values()]} -> "
               f"{[round(v['cost'], 4) for v in new.values()]} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+def cmd_large(args: argparse.Namespace) -> None:
+    """Score each stored run's best design on two more held-out samples of ``args.n`` plants (the issue's
+    protocol asks 256; the runs were scored on 64), seeds ``args.seeds``, and print per draw each method's
+    mean held-out cost and the ratio of every gradient method to CMA-ES.  Scores are appended to
+    ``methods_large_TAG.jsonl`` one design at a time, so a rerun resumes; ``--part i/k`` scores every k-th
+    design from the i-th (two processes pinned to two cores split the work)."""
+
+    from jaxdsc import presets, scenario, tune
+
+    out = RUNS.with_name(RUNS.name.replace("methods_runs", "methods_large"))
+    seeds = [int(x) for x in args.seeds.split(",")]
+    i_part, k_part = (int(x) for x in args.part.split("/"))
+    done = {(r["key"], r["n"], tuple(r["seeds"])) for r in _lines(out)}
+    rows = [r for r in load() if not args.methods or r["method"] in args.methods.split(",")]
+    ev = scenario.as_float(presets.yue2017())
+    for r in rows[i_part::k_part]:
+        if (r["key"], args.n, tuple(seeds)) in done:
+            continue
+        t0 = time.perf_counter()
+        space = tune.GainSpace.ladder(r["rung"])
+        h = {str(s): heldout_metrics(space, best_design(r), ev, args.n, s, None)[0] for s in seeds}
+        with open(out, "a") as f:  # one line per design, written whole; a rerun skips it
+            f.write(json.dumps({"key": r["key"], "n": args.n, "seeds": seeds, "heldout": h}) + "\n")
+        print(f"{r['key']}: {[round(v['cost'], 4) for v in h.values()]} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    if k_part > 1:
+        return
+    scored = {r["key"]: r for r in _lines(out) if r["n"] == args.n and r["seeds"] == seeds}
+    by = {}  # (draw, method label) -> mean held-out cost over the two samples
+    for r in rows:
+        if r["key"] in scored:
+            lab = r["method"] + ("/curriculum" if r.get("curriculum") else "")
+            by[(r["draw"], lab)] = float(np.mean([v["cost"] for v in scored[r["key"]]["heldout"].values()]))
+    labs = sorted({lab for _, lab in by}, key=lambda x: (x != "cmaes", x))
+    draws = sorted({d for d, _ in by})
+    print(f"\n| draw | {' | '.join(labs)} | " + " | ".join(f"{lab} ÷ cmaes" for lab in labs[1:]) + " |")
+    print("|---" * (1 + 2 * len(labs) - 1) + "|")
+    for d in draws:
+        c = by.get((d, "cmaes"))
+        vals = [by.get((d, lab)) for lab in labs]
+        print(f"| {d} | " + " | ".join("—" if v is None else f"{v:.4f}" for v in vals) + " | "
+              + " | ".join("—" if v is None or c is None else f"{v / c:.2f}" for v in vals[1:]) + " |")
+    med = {lab: np.median([by[(d, lab)] for d in draws if (d, lab) in by]) for lab in labs}
+    ratio = {lab: np.median([by[(d, lab)] / by[(d, "cmaes")] for d in draws if (d, lab) in by and (d, "cmaes") in by])
+             for lab in labs[1:]}
+    print("| median | " + " | ".join(f"{med[lab]:.4f}" for lab in labs) + " | "
+          + " | ".join(f"{med[lab] / med['cmaes']:.2f} of the medians, {ratio[lab]:.2f} per draw" for lab in labs[1:])
+          + " |")
+
+
+def _lines(path: Path) -> list[dict]:
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
 
 
 def cmd_rescore(args: argparse.Namespace) -> None:
@@ -587,7 +636,8 @@ def cmd_report(args: argparse.Namespace) -> None:
         + (" The first 4 training plants start at the corners of the initial state's box (`montecarlo.with_corners`)."
            if rows[0].get("corners") is True else "")
         + (f" The training cost adds, for every plant, {rows[0].get('startup_weight', 1):g} × the smooth peak term of "
-           "its first 0.05 s restarted from each of the 4 corners of the initial state's box (`tune.CostWeights.startup`)."
+           "its first 0.05 s restarted from each of the 4 corners of the initial state's box (`tune.CostWeights.startup`, "
+           "revision b4c6910; removed from the library since)."
            if rows[0].get("corners") == "startup" else "")
         + (" Rows `.../CMA-ES on N plants` run their CMA-ES generations on the draw's first N plants "
            "(`tune.Switch(first_batch=N)`); their curves start at the switch, on the whole batch."
@@ -757,12 +807,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="M in the training cost (a margin below the held-out's 25; default: 25)")
     r.add_argument("--first-batch", type=int, default=None,
                    help="cmaes+adam, cmaes+lbfgs: CMA-ES on the first N training plants only (tune.Switch.first_batch)")
-    r.add_argument("--corners", nargs="?", const="batch", choices=("batch", "startup"), default=None,
-                   help="batch (the default with no value): the first 2**k training plants (4 for yue2017) at the "
-                        "corners of the initial state's box (montecarlo.with_corners); startup: every training plant "
-                        "also restarted from each corner for its start-up peak (tune.CostWeights.startup)")
-    r.add_argument("--startup-weight", type=float, default=None,
-                   help="with --corners startup: the start-up terms' weight (tune.CostWeights.startup_weight; default 1)")
+    r.add_argument("--corners", action="store_true",
+                   help="the first 2**k training plants (4 for yue2017) at the corners of the initial state's box "
+                        "(montecarlo.with_corners)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--cores", default="0,1")
     j = sub.add_parser("job")
@@ -777,6 +824,11 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--budget", type=float, default=120.0)
     pp.add_argument("--ratio", type=float, default=None, help="pair iteration ÷ one chain's (default: measured)")
     pp.add_argument("--core", type=int, default=0, help="the core the ratio is measured on")
+    lg = sub.add_parser("large", help="the stored designs on two more held-out samples of --n plants")
+    lg.add_argument("--n", type=int, default=256)
+    lg.add_argument("--seeds", default="5000,6000", metavar="A,B")
+    lg.add_argument("--methods", default="", help="only these methods (default: all)")
+    lg.add_argument("--part", default="0/1", metavar="I/K", help="score every K-th design from the I-th")
     rs = sub.add_parser("rescore", help="score the stored designs on their training plants at another step")
     rs.add_argument("--dt", type=float, default=5e-4)
     gp = sub.add_parser("gap", help="the chosen designs on a fresh sample at the training horizon, beside the 50-s held-out")
@@ -795,6 +847,8 @@ def main() -> None:
         cmd_job(args.spec)
     elif args.cmd == "reeval":
         cmd_reeval(args)
+    elif args.cmd == "large":
+        cmd_large(args)
     elif args.cmd == "rescore":
         cmd_rescore(args)
     elif args.cmd == "pair":

@@ -322,13 +322,13 @@ class Uncertainty:
             return s
 
         batch = jax.vmap(corner)(jnp.asarray(bits))
-        bad = _first_violation(batch)
-        if bad is None:
-            try:
-                validate(batch, (len(bits),))  # anything else scenario.validate checks
-            except ValueError as e:
-                raise ValueError(f"uncertainty spec allows an invalid scenario at a corner of its ranges: {e}") from e
+        try:
+            validate(batch, (len(bits),))  # shapes, then the range rules (scenario.violations)
             return
+        except ValueError as e:
+            bad = _first_violation(batch)  # a failure only: name the corner's values
+            if bad is None:
+                raise ValueError(f"uncertainty spec allows an invalid scenario at a corner of its ranges: {e}") from e
         row, reason = bad
         vals = ", ".join(f"{p} = {_fmt(np.asarray(_get(batch, p))[row])}" for p, _ in cons)
         raise ValueError(f"uncertainty spec allows an invalid scenario at a corner of its ranges: {reason} "

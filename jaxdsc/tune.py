@@ -28,7 +28,7 @@ import numpy as np
 import optax
 
 from . import controllers, fuzzy, sim
-from ._pytree import pytree_dataclass, static_field
+from ._pytree import pytree_dataclass
 from .adjoint import Adjoint, Direct, Forward, Nested, Tape
 from .adjoint import check as check_adjoint
 from .controller import Gains
@@ -58,8 +58,7 @@ def gradient_adjoint(adjoint: Adjoint | None, batch: Scenario) -> Adjoint:
 
 @pytree_dataclass
 class CostWeights:
-    """Weights and reference scales of :func:`tracking_cost` (traced scalars; ``startup`` and
-    ``startup_s`` are static).
+    """Weights and reference scales of :func:`tracking_cost` (traced scalars).
 
     J = w_track  <z_1²>/z_ref²  +  w_late <z_1²>_{t >= transient}/z_ref²
       + w_effort <v²>/v_ref²     +  w_chatter <v̇²>/vdot_ref²
@@ -79,21 +78,6 @@ class CostWeights:
     z_ref = 0.006 (RMS z_1 of the paper's gains as simulated here, 0.0059 over 50 s; the paper prints
     no RMS, S-12), v_ref = 10, vdot_ref = 400 1/s (the paper's
     ≈10 Hz chatter), M = 25 (Fig. 3, Assumption 4), s = 0.5.
-
-    ``startup`` (static): initial states (each of n floats) whose start-up peak the *training*
-    objective also prices.  Every loop of a batch is then restarted from each of them and simulated
-    over its first ``startup_s`` s only (a multiple of the record spacing), and its J gains
-    ``startup_weight`` × the smooth peak terms of those short runs (a restart that diverges or is not
-    finite counts ``diverged_cost`` there, × the weight, and is not flagged in 'diverged').  Why:
-    the start-up control v(0) depends on the design and the initial state alone, and is largest on
-    an edge of the initial state's box, which a random training draw seldom reaches
-    (:func:`jaxdsc.montecarlo.corners`); unlike corners inside the batch, these restarts add
-    nothing to the tracking average.  Each is startup_s / t_final of a loop in steps, but they are a
-    second scan in every cost: a CMA-ES generation on benchmarks/RESULTS.md "methods-h10cs" costs 3–5 %
-    more (measured apart) and compiles 1.6× as long, and neither method's held-out cost improved on the
-    corners in the batch (:func:`jaxdsc.montecarlo.with_corners`).  The
-    evaluation cost (``exact``) leaves the term out.  ``startup`` must be a tuple of tuples of floats
-    (hashable): :func:`startup_states` makes one from an array, e.g. ``montecarlo.corners(sc, unc)``.
     """
 
     track: Array = 1.0
@@ -108,9 +92,6 @@ class CostWeights:
     v_limit: Array = 25.0
     v_soft: Array = 0.5
     diverged_cost: Array = 1e3
-    startup_weight: Array = 1.0
-    startup: tuple[tuple[float, ...], ...] = static_field(default=())
-    startup_s: float = static_field(default=0.05)
 
     @property
     def limits(self) -> sim.EffortLimits:
@@ -121,83 +102,21 @@ class CostWeights:
 COST_TERMS = ("track", "late", "effort", "chatter", "sat", "peak")  # the keys of cost_terms
 
 
-def _peak(it: Any, w: CostWeights, exact: bool) -> Array:
-    """The peak term w_peak max(peak|v| - M, 0)² of a Result's integrals (:class:`CostWeights`)."""
-    peak_v = it.max_v if exact else w.v_soft * it.lse_v
-    return w.peak * jnp.square(jnp.maximum(peak_v - w.v_limit, 0.0))
-
-
 def cost_terms(res: sim.Result, w: CostWeights, t_final: float, transient: float,
                exact: bool = False) -> dict[str, Array]:
     """The weighted terms of J from a Result's integrals (see :class:`CostWeights`).  ``exact``
     (static): the peak term prices the exact max |v| instead of its smooth upper bound."""
     it = res.integrals
     T = t_final
+    peak_v = it.max_v if exact else w.v_soft * it.lse_v
     return {
         "track": w.track * it.iz1 / (T * w.z_ref**2),
         "late": w.late * it.iz1_late / ((T - transient) * w.z_ref**2),
         "effort": w.effort * it.iv2 / (T * w.v_ref**2),
         "chatter": w.chatter * it.idv2 / (T * w.vdot_ref**2),
         "sat": w.sat * it.ipen / T,
-        "peak": _peak(it, w, exact),
+        "peak": w.peak * jnp.square(jnp.maximum(peak_v - w.v_limit, 0.0)),
     }
-
-
-def startup_states(states: Any) -> tuple[tuple[float, ...], ...]:
-    """``CostWeights.startup`` from initial states (C, n) given as any array-like (e.g. the
-    :func:`jaxdsc.montecarlo.corners` of x0's box): the hashable tuple of tuples the static field needs."""
-    a = np.asarray(states, np.float64)
-    if a.ndim != 2:
-        raise ValueError(f"startup_states: initial states must be a (C, n) array (got shape {a.shape})")
-    return tuple(tuple(float(v) for v in row) for row in a)
-
-
-def startup_config(cfg: SimConfig, w: CostWeights) -> SimConfig:
-    """The settings of ``w.startup``'s short restarts: ``cfg`` over ``w.startup_s`` s, validated."""
-    short = dataclasses.replace(cfg, t_final=float(w.startup_s), transient=None)
-    try:
-        scenario_validate_config(short)
-    except ValueError as e:
-        raise ValueError(f"CostWeights.startup_s ({w.startup_s!r} s): {e}") from None
-    return short
-
-
-def check_startup(w: CostWeights, batch: Scenario) -> None:
-    """ValueError unless ``w.startup`` fits ``batch``: initial states of n finite floats, and a
-    start-up window the batch's step and record spacing allow (:class:`CostWeights`)."""
-    if not isinstance(w.startup, tuple) or not all(isinstance(x, tuple) for x in w.startup):
-        raise ValueError("CostWeights.startup must be a tuple of tuples of floats (hashable; tune.startup_states "
-                         f"makes one from an array; got {type(w.startup).__name__})")
-    if not w.startup:
-        return
-    n = batch.x0.shape[-1]
-    states = np.asarray(w.startup, dtype=np.float64) if all(len(x) == n for x in w.startup) else None
-    if states is None or states.ndim != 2 or not np.all(np.isfinite(states)):
-        raise ValueError(f"CostWeights.startup must be a tuple of initial states of {n} finite floats each "
-                         f"(got {w.startup!r})")
-    startup_config(batch.config, w)
-
-
-def startup_peaks(batch: Scenario, w: CostWeights, adjoint: Adjoint | None = None) -> Array:
-    """The start-up terms of :class:`CostWeights` for every loop of a stacked batch (B,):
-    ``w.startup_weight`` × the sum over ``w.startup``'s C initial states of the smooth peak term of
-    the loop restarted from that state, over its first ``w.startup_s`` s (one batch-last scan of
-    B × C loops; ``adjoint``: its adjoint, None: :func:`gradient_adjoint`'s default for it)."""
-    states = jnp.asarray(w.startup, batch.x0.dtype)  # (C, n)
-    nb, nc = batch.x0.shape[0], states.shape[0]
-    twins = jax.tree.map(lambda x: jnp.repeat(x, nc, axis=0), batch)
-    twins = twins.replace(x0=jnp.tile(states, (nb, 1)), config=startup_config(batch.config, w))
-    res = sim.simulate_batch(twins, record=(), limits=w.limits, adjoint=gradient_adjoint(adjoint, twins))
-    p = _peak(res.integrals, w, exact=False)
-    p = jnp.where(res.diverged | ~jnp.isfinite(p), w.diverged_cost, p)
-    return w.startup_weight * jnp.sum(p.reshape(nb, nc), axis=1)
-
-
-def _add_startup(j: Array, aux: dict[str, Array], s: Array, exact: bool) -> tuple[Array, dict[str, Array]]:
-    """J and aux with the start-up terms ``s`` of :func:`startup_peaks`: added to the training
-    objective (J itself, or aux's 'objective' when ``exact``), and kept in aux as 'startup'."""
-    aux = dict(aux, startup=s, objective=jnp.where(aux["diverged"], aux["objective"], aux["objective"] + s))
-    return (j if exact else aux["objective"]), aux
 
 
 def tracking_cost(
@@ -217,10 +136,7 @@ def tracking_cost(
     if gains is not None:
         sc = sc.replace(gains=gains)
     res = sim.simulate(sc, record=(), limits=w.limits, adjoint=gradient_adjoint(adjoint, sc))
-    j, aux = loop_cost(res, w, sc.config, exact)
-    if w.startup:
-        j, aux = _add_startup(j, aux, startup_peaks(jax.tree.map(lambda x: x[None], sc), w)[0], exact)
-    return j, aux
+    return loop_cost(res, w, sc.config, exact)
 
 
 def batch_tracking_cost(
@@ -239,10 +155,7 @@ def batch_tracking_cost(
     if gains is not None:
         batch = batch.replace(gains=gains)
     res = sim.simulate_batch(batch, record=(), limits=w.limits, adjoint=gradient_adjoint(adjoint, batch))
-    j, aux = loop_cost(res, w, batch.config, exact)
-    if w.startup:  # a forward-only caller's DIRECT carries over; a gradient's adjoint is chosen for the restarts
-        j, aux = _add_startup(j, aux, startup_peaks(batch, w, DIRECT if isinstance(adjoint, Direct) else None), exact)
-    return j, aux
+    return loop_cost(res, w, batch.config, exact)
 
 
 def loop_cost(res: sim.Result, w: CostWeights, cfg: SimConfig, exact: bool = False) -> tuple[Array, dict[str, Array]]:
@@ -536,8 +449,6 @@ def per_sample_gradients(space: GainSpace, adjoint: Adjoint | None, u: dict[str,
         grad, (j, aux) = jax.grad(total, has_aux=True)(ub)
         return j, aux, grad
 
-    if w.startup:
-        raise ValueError("CostWeights.startup is not supported with the Forward adjoint (use reverse mode)")
     # forward mode: one batch-last pass carrying one tangent per scalar of u
     # (sim.simulate_batch_jvp).  The direction e_p perturbs every sample's own copy of u, so the
     # output tangent is dJ_b/du_p for all b together.
@@ -590,9 +501,6 @@ def _batch_costs(space: GainSpace) -> Callable[[dict[str, Array], Scenario, Cost
         batch = batch.replace(gains=g)
         res = sim.simulate_batch(batch, record=(), limits=w.limits, adjoint=DIRECT)
         costs = [loop_cost(res, w, batch.config, exact) for exact in (False, True)]
-        if w.startup:
-            s = startup_peaks(batch, w, DIRECT)
-            costs = [_add_startup(j, aux, s, exact) for (j, aux), exact in zip(costs, (False, True), strict=True)]
         return tuple((jnp.mean(j), dict(aux, cost=j)) for j, aux in costs)
 
     return jax.jit(f)
@@ -1199,7 +1107,6 @@ def optimize(
     """
     m = _as_method(method)
     space.check(train)
-    check_startup(weights, train)
     train = space.explicit(train)
     if state is None:
         state = init(space, jax.tree.map(lambda x: x[0], train), m)

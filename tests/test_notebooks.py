@@ -105,8 +105,10 @@ def _execute_all(tmp: Path) -> dict[str, dict[str, Any]]:
 
     async def main() -> None:
         sem = asyncio.Semaphore(WORKERS)
-        # longest first (the two that compile a gradient), so that the pool finishes together
-        order = sorted(NOTEBOOKS, key=lambda p: (p.name not in ("01_tune_gains.ipynb", "03_custom_plant.ipynb"), p.name))
+        # longest first, so that the pool finishes together (alone on 2 cores, 2026-12-24: 04 59 s, 03 51 s,
+        # 01 38 s, 00 16 s, 02 14 s; in this order 89 s in all, against 114 s with 04 last)
+        longest = ("04_controllers.ipynb", "03_custom_plant.ipynb", "01_tune_gains.ipynb")
+        order = sorted(NOTEBOOKS, key=lambda p: (longest.index(p.name) if p.name in longest else len(longest), p.name))
         await asyncio.gather(*(run(p, sem) for p in order))
 
     asyncio.run(main())

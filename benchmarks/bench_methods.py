@@ -17,7 +17,8 @@ rows go to ``benchmarks/methods_runs.jsonl`` as they finish, and a rerun skips t
 there (resumable).  ``report`` renders RESULTS.md's "methods" section and the figure
 ``docs/figures/methods.png`` (best training cost vs wall time, median and IQR over draws).
 ``rescore --dt DT`` scores the stored designs on their training plants at another step; ``gap`` scores
-them on a fresh sample at the training horizon beside the 50-s held-out cost; ``pair``
+them on a fresh sample at the training horizon beside the 50-s held-out cost; ``large --n N`` scores them on two
+more held-out samples of N plants (default 256) and tabulates each variant against CMA-ES per draw; ``pair``
 replays two stored runs as two Adam chains sharing one batch (an emulation, with the batch's cost
 measured).
 
@@ -68,8 +69,7 @@ def key(spec: dict) -> str:
             + (f"|x{spec['switch']}" if spec.get("switch") else "")
             + (f"|m{spec['v_limit']:g}" if spec.get("v_limit") else "")
             + (f"|f{spec['first_batch']}" if spec.get("first_batch") else "")
-            + {None: "", True: "|c", "startup": "|cs"}[spec.get("corners")]
-            + (f"{spec['startup_weight']:g}" if spec.get("startup_weight") is not None else ""))
+            + ("|c" if spec.get("corners") else ""))  # (stored keys of the removed corners "startup": "|cs[W]")
 
 
 def use_tag(tag: str | None) -> None:
@@ -263,6 +263,9 @@ def specs(args: argparse.Namespace) -> list[dict]:
 def cmd_run(args: argparse.Namespace) -> None:
     todo = [s for s in specs(args) if key(s) not in done_keys()]
     stored = {tuple(int(k) for k in r["heldout"]) for r in load()}
+    if todo and any(r.get("corners") == "startup" for r in load()):
+        raise SystemExit(f"{RUNS} holds runs with --corners startup, an option removed since revision b4c6910: "
+                         "rerun them there, or give new runs their own --tag")
     if todo and stored - {tuple(todo[0].get("heldout_seeds", HELDOUT_SEEDS))}:
         raise SystemExit(f"{RUNS} holds runs scored on held-out seeds {sorted(stored)}: give this comparison its own --tag")
     print(f"{len(todo)} run(s) to do", flush=True)
@@ -331,15 +334,29 @@ def cmd_large(args: argparse.Namespace) -> None:
     protocol asks 256; the runs were scored on 64), seeds ``args.seeds``, and print per draw each method's
     mean held-out cost and the ratio of every gradient method to CMA-ES.  Scores are appended to
     ``methods_large_TAG.jsonl`` one design at a time, so a rerun resumes; ``--part i/k`` scores every k-th
-    design from the i-th (two processes pinned to two cores split the work)."""
+    design from the i-th, so that k processes (each pinned to a core with ``taskset``) split the work; the
+    table is printed by a call without ``--part``."""
 
     from jaxdsc import presets, scenario, tune
 
     out = RUNS.with_name(RUNS.name.replace("methods_runs", "methods_large"))
-    seeds = [int(x) for x in args.seeds.split(",")]
-    i_part, k_part = (int(x) for x in args.part.split("/"))
-    done = {(r["key"], r["n"], tuple(r["seeds"])) for r in _lines(out)}
+    try:
+        seeds = [int(x) for x in args.seeds.split(",")]
+        i_part, k_part = (int(x) for x in args.part.split("/"))
+    except ValueError:
+        raise SystemExit(f"--seeds takes A,B and --part I/K, integers (got {args.seeds!r}, {args.part!r})") from None
+    if len(seeds) != 2 or seeds[0] == seeds[1] or args.n < 1 or not 0 <= i_part < k_part:
+        raise SystemExit(f"--seeds takes two different seeds, --n >= 1, --part I/K with 0 <= I < K "
+                         f"(got {args.seeds!r}, {args.n}, {args.part!r})")
     rows = [r for r in load() if not args.methods or r["method"] in args.methods.split(",")]
+    if {str(x) for x in seeds} & {k for r in rows for k in r["heldout"]}:
+        raise SystemExit(f"--seeds {args.seeds}: the runs were scored on these held-out samples already")
+    if len({(r["rung"], r["budget"]) for r in rows}) != 1 or len({r["hyper"] for r in rows if r["method"] == "cmaes"}) != 1:
+        raise SystemExit("large compares the variants of one rung and budget with one CMA-ES setting (use --methods or a --tag)")
+    variants = [(r["draw"], label(r), r["hyper"]) for r in rows]
+    if len(set(variants)) < len(variants):
+        raise SystemExit(f"{RUNS} holds several runs of one variant on one draw")
+    done = {(r["key"], r["n"], tuple(r["seeds"])) for r in _lines(out)}
     ev = scenario.as_float(presets.yue2017())
     for r in rows[i_part::k_part]:
         if (r["key"], args.n, tuple(seeds)) in done:
@@ -353,10 +370,11 @@ def cmd_large(args: argparse.Namespace) -> None:
     if k_part > 1:
         return
     scored = {r["key"]: r for r in _lines(out) if r["n"] == args.n and r["seeds"] == seeds}
-    by = {}  # (draw, method label) -> mean held-out cost over the two samples
+    many = len({(label(r), r["hyper"]) for r in rows}) > len({label(r) for r in rows})  # several values of one variant
+    by = {}  # (draw, variant) -> mean held-out cost over the two samples; CMA-ES's row is "cmaes"
     for r in rows:
         if r["key"] in scored:
-            lab = r["method"] + ("/curriculum" if r.get("curriculum") else "")
+            lab = label(r) + (f" ({HYPER[r['method']]}={r['hyper']:g})" if many and r["method"] != "cmaes" else "")
             by[(r["draw"], lab)] = float(np.mean([v["cost"] for v in scored[r["key"]]["heldout"].values()]))
     labs = sorted({lab for _, lab in by}, key=lambda x: (x != "cmaes", x))
     draws = sorted({d for d, _ in by})
@@ -615,7 +633,7 @@ def cmd_report(args: argparse.Namespace) -> None:
     if not rows:
         raise SystemExit(f"no runs in {RUNS}")
     if len({(r.get("corners"), r.get("startup_weight")) for r in rows}) > 1:
-        raise SystemExit(f"{RUNS} mixes runs with different --corners or --startup-weight: give them separate tags")
+        raise SystemExit(f"{RUNS} mixes runs with different corners settings: give them separate tags")
     seeds = list(rows[0]["heldout"])  # the held-out samples' seeds (one pair per runs file: load)
     ch = chosen(rows)
     lines = [

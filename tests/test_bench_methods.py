@@ -56,3 +56,37 @@ def test_run_options_name_their_runs_and_bad_combinations_are_refused(tmp_path):
     runs.write_text('{"key": "a", "heldout": {"1000": {}, "2000": {}}}\n{"key": "b", "heldout": {"3000": {}, "4000": {}}}\n')
     with pytest.raises(SystemExit, match="held-out samples"):
         bm.load(runs)
+
+
+def test_large_refuses_what_it_cannot_compare(tmp_path, monkeypatch):
+    """``large`` (the stored designs on bigger held-out samples) refuses, before it simulates anything: bad
+    --seeds / --part, seeds the runs were already scored on, runs without one CMA-ES setting to compare
+    with, two rungs, and two runs of one variant on one draw; a run with corners "startup" (removed option)
+    is refused by ``run``."""
+    runs = tmp_path / "methods_runs_t.jsonl"
+    monkeypatch.setattr(bm, "RUNS", runs)
+
+    def row(method: str, draw: int, hyper: float = 0.5, rung: str = "d125", **kw) -> str:
+        import json
+
+        return json.dumps({"key": f"{method}{draw}{hyper}{rung}", "method": method, "draw": draw, "hyper": hyper,
+                           "rung": rung, "budget": 120.0, "objective": "log", "heldout": {"3000": {}, "4000": {}}, **kw})
+
+    def large(*argv: str) -> None:
+        bm.cmd_large(bm.build_parser().parse_args(["large", *argv]))
+
+    runs.write_text("\n".join([row("cmaes", 0), row("cmaes+adam", 0, 1.0)]) + "\n")
+    for argv, says in ((["--part", "1/1"], "--part"), (["--seeds", "5000"], "two different"),
+                       (["--seeds", "5000,x"], "integers"), (["--seeds", "3000,6000"], "scored on these"),
+                       (["--methods", "cmaes+adam"], "one CMA-ES setting")):
+        with pytest.raises(SystemExit, match=says):
+            large(*argv)
+    runs.write_text("\n".join([row("cmaes", 0), row("cmaes", 1, rung="d45")]) + "\n")
+    with pytest.raises(SystemExit, match="one rung"):
+        large()
+    runs.write_text("\n".join([row("cmaes", 0), row("cmaes+adam", 0, 1.0), row("cmaes+adam", 0, 1.0, draw_note=1)]) + "\n")
+    with pytest.raises(SystemExit, match="several runs of one variant"):
+        large()
+    runs.write_text(row("cmaes", 0, corners="startup") + "\n")
+    with pytest.raises(SystemExit, match="b4c6910"):
+        bm.cmd_run(bm.build_parser().parse_args(["run", "--rungs", "d125", "--methods", "cmaes", "--draws", "1"]))

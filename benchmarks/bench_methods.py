@@ -223,7 +223,10 @@ def parse_grid(text: str) -> dict[str, list[float]]:
 def specs(args: argparse.Namespace) -> list[dict]:
     grid = parse_grid(args.grid)
     smooth = [float(x) for x in args.smooth.split(",")] if args.smooth else None
-    seeds = [int(x) for x in args.heldout_seeds.split(",")]
+    try:
+        seeds = [int(x) for x in args.heldout_seeds.split(",")]
+    except ValueError:
+        seeds = []
     if len(seeds) != 2 or seeds[0] == seeds[1]:
         raise SystemExit(f"--heldout-seeds takes two different seeds A,B (got {args.heldout_seeds!r})")
     curriculum = None

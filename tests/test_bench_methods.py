@@ -47,7 +47,8 @@ def test_run_options_name_their_runs_and_bad_combinations_are_refused(tmp_path):
     assert bm.label(_specs("--methods", "cmaes+adam", "--horizon", "10", "--curriculum", "5,20")[0]).endswith(
         "/first 20 over 5 s")
     for bad in (["--curriculum", "5"], ["--curriculum", "10,20"], ["--curriculum", "5,0"],
-                ["--curriculum", "5,20", "--window", "2"], ["--heldout-seeds", "3000"], ["--schedule-iters", "0"]):
+                ["--curriculum", "5,20", "--window", "2"], ["--heldout-seeds", "3000"],
+                ["--heldout-seeds", "3000,x"], ["--schedule-iters", "0"]):
         with pytest.raises(SystemExit):
             _specs("--methods", "cmaes+adam", "--horizon", "10", *bad)
     with pytest.raises(SystemExit):

@@ -81,11 +81,24 @@ def use_tag(tag: str | None) -> None:
                               f"methods-{tag}")
 
 
+def read_jsonl(path: Path) -> list[dict]:
+    """The rows of a JSON-lines file (none if it does not exist)."""
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
+
+
+def seed_pair(text: str, flag: str) -> list[int]:
+    """Two different integer seeds from ``A,B`` (SystemExit naming ``flag`` otherwise)."""
+    try:
+        seeds = [int(x) for x in text.split(",")]
+    except ValueError:
+        seeds = []
+    if len(seeds) != 2 or seeds[0] == seeds[1]:
+        raise SystemExit(f"{flag} takes two different seeds A,B, integers (got {text!r})")
+    return seeds
+
+
 def done_keys(path: Path | None = None) -> set[str]:
-    path = path or RUNS
-    if not path.exists():
-        return set()
-    return {json.loads(line)["key"] for line in path.read_text().splitlines() if line.strip()}
+    return {r["key"] for r in read_jsonl(path or RUNS)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -223,12 +236,7 @@ def parse_grid(text: str) -> dict[str, list[float]]:
 def specs(args: argparse.Namespace) -> list[dict]:
     grid = parse_grid(args.grid)
     smooth = [float(x) for x in args.smooth.split(",")] if args.smooth else None
-    try:
-        seeds = [int(x) for x in args.heldout_seeds.split(",")]
-    except ValueError:
-        seeds = []
-    if len(seeds) != 2 or seeds[0] == seeds[1]:
-        raise SystemExit(f"--heldout-seeds takes two different seeds A,B (got {args.heldout_seeds!r})")
+    seeds = seed_pair(args.heldout_seeds, "--heldout-seeds")
     curriculum = None
     if args.curriculum:
         w_s, _, k = args.curriculum.partition(",")
@@ -265,8 +273,9 @@ def specs(args: argparse.Namespace) -> list[dict]:
 
 def cmd_run(args: argparse.Namespace) -> None:
     todo = [s for s in specs(args) if key(s) not in done_keys()]
-    stored = {tuple(int(k) for k in r["heldout"]) for r in load()}
-    if todo and any(r.get("corners") == "startup" for r in load()):
+    rows = load()
+    stored = {tuple(int(k) for k in r["heldout"]) for r in rows}
+    if todo and any(r.get("corners") == "startup" for r in rows):
         raise SystemExit(f"{RUNS} holds runs with --corners startup, an option removed since revision b4c6910: "
                          "rerun them there, or give new runs their own --tag")
     if todo and stored - {tuple(todo[0].get("heldout_seeds", HELDOUT_SEEDS))}:
@@ -343,14 +352,13 @@ def cmd_large(args: argparse.Namespace) -> None:
     from jaxdsc import presets, scenario, tune
 
     out = RUNS.with_name(RUNS.name.replace("methods_runs", "methods_large"))
+    seeds = seed_pair(args.seeds, "--seeds")
     try:
-        seeds = [int(x) for x in args.seeds.split(",")]
         i_part, k_part = (int(x) for x in args.part.split("/"))
     except ValueError:
-        raise SystemExit(f"--seeds takes A,B and --part I/K, integers (got {args.seeds!r}, {args.part!r})") from None
-    if len(seeds) != 2 or seeds[0] == seeds[1] or args.n < 1 or not 0 <= i_part < k_part:
-        raise SystemExit(f"--seeds takes two different seeds, --n >= 1, --part I/K with 0 <= I < K "
-                         f"(got {args.seeds!r}, {args.n}, {args.part!r})")
+        i_part, k_part = 0, 0
+    if args.n < 1 or not 0 <= i_part < k_part:
+        raise SystemExit(f"--n >= 1 and --part I/K with integers 0 <= I < K (got {args.n}, {args.part!r})")
     rows = [r for r in load() if not args.methods or r["method"] in args.methods.split(",")]
     if {str(x) for x in seeds} & {k for r in rows for k in r["heldout"]}:
         raise SystemExit(f"--seeds {args.seeds}: the runs were scored on these held-out samples already")
@@ -359,7 +367,7 @@ def cmd_large(args: argparse.Namespace) -> None:
     variants = [(r["draw"], label(r), r["hyper"]) for r in rows]
     if len(set(variants)) < len(variants):
         raise SystemExit(f"{RUNS} holds several runs of one variant on one draw")
-    done = {(r["key"], r["n"], tuple(r["seeds"])) for r in _lines(out)}
+    done = {(r["key"], r["n"], tuple(r["seeds"])) for r in read_jsonl(out)}
     ev = scenario.as_float(presets.yue2017())
     for r in rows[i_part::k_part]:
         if (r["key"], args.n, tuple(seeds)) in done:
@@ -372,7 +380,7 @@ def cmd_large(args: argparse.Namespace) -> None:
         print(f"{r['key']}: {[round(v['cost'], 4) for v in h.values()]} ({time.perf_counter() - t0:.0f} s)", flush=True)
     if k_part > 1:
         return
-    scored = {r["key"]: r for r in _lines(out) if r["n"] == args.n and r["seeds"] == seeds}
+    scored = {r["key"]: r for r in read_jsonl(out) if r["n"] == args.n and r["seeds"] == seeds}
     many = len({(label(r), r["hyper"]) for r in rows}) > len({label(r) for r in rows})  # several values of one variant
     by = {}  # (draw, variant) -> mean held-out cost over the two samples; CMA-ES's row is "cmaes"
     for r in rows:
@@ -394,10 +402,6 @@ def cmd_large(args: argparse.Namespace) -> None:
     print("| median | " + " | ".join(f"{med[lab]:.4f}" for lab in labs) + " | "
           + " | ".join(f"{med[lab] / med['cmaes']:.2f} of the medians, {ratio[lab]:.2f} per draw" for lab in labs[1:])
           + " |")
-
-
-def _lines(path: Path) -> list[dict]:
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
 
 
 def cmd_rescore(args: argparse.Namespace) -> None:
@@ -539,7 +543,7 @@ def cmd_gap(args: argparse.Namespace) -> None:
 def load(path: Path | None = None) -> list[dict]:
     """The stored runs (SystemExit if they were scored on different held-out samples: one pair per runs file)."""
     path = path or RUNS
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    rows = read_jsonl(path)
     seeds = {tuple(int(k) for k in r["heldout"]) for r in rows}
     if len(seeds) > 1:
         raise SystemExit(f"{path} mixes held-out samples {sorted(seeds)}: use one --tag per set of --heldout-seeds")

@@ -4,8 +4,8 @@ Every run tunes one rung of ``tune.LADDER`` (d = 10, 17, 45, 125 tuned scalars o
 one method (``tune.make_method``: adam, lbfgs, cmaes, random, cmaes+adam; also cmaes+lbfgs, built here)
 and one hyper-parameter (Adam's lr, also cmaes+adam's, CMA-ES's sigma0, the (1+1)-ES scale, L-BFGS's
 max_step), on one training draw (``--batch`` perturbed plants of seed ``draw``, ``--horizon`` s at ``--dt``;
-CMA-ES and the ES are also seeded with the draw; cmaes+adam and cmaes+lbfgs switch after ``--switch``
-generations), for
+CMA-ES and the ES are also seeded with the draw, or with draw + 1000 k for optimiser seed k of ``--opt-seeds``;
+cmaes+adam and cmaes+lbfgs switch after ``--switch`` generations), for
 ``--budget`` seconds of wall time in iterations (compilation excluded and recorded apart:
 ``tune.optimize(..., budget_s=)``).  The best design is then evaluated on two independent held-out
 samples (``--heldout-n`` plants each, seeds 1000 and 2000 unless ``--heldout-seeds``, 50 s at the default step, default
@@ -50,6 +50,7 @@ HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale"
          "cmaes+lbfgs": "max_step"}
 LADDER_D = {"d10": 10, "d17": 17, "d45": 45, "d125": 125}  # d of each rung on yue2017
 CUTS = (60.0, 120.0, 300.0)  # earlier budgets the S table also reads off a longer run
+STOCHASTIC = ("cmaes", "random", "cmaes+adam", "cmaes+lbfgs")  # seeded methods (--opt-seeds; Adam and L-BFGS are not)
 GRADIENT = ("adam", "lbfgs", "cmaes+adam", "cmaes+lbfgs")  # the methods that take gradient steps (objective, S's numerator)
 ADAM = ("adam", "cmaes+adam")  # the methods that take --window, --smooth and --reject (tune.Gradient's options)
 SWITCHED = ("cmaes+adam", "cmaes+lbfgs")  # CMA-ES for --switch generations, then the gradient method (tune.Switch)
@@ -69,7 +70,8 @@ def key(spec: dict) -> str:
             + (f"|x{spec['switch']}" if spec.get("switch") else "")
             + (f"|m{spec['v_limit']:g}" if spec.get("v_limit") else "")
             + (f"|f{spec['first_batch']}" if spec.get("first_batch") else "")
-            + ("|c" if spec.get("corners") else ""))  # (stored keys of the removed corners "startup": "|cs[W]")
+            + ("|c" if spec.get("corners") else "")  # (stored keys of the removed corners "startup": "|cs[W]")
+            + (f"|o{spec['opt_seed']}" if spec.get("opt_seed") else ""))
 
 
 def use_tag(tag: str | None) -> None:
@@ -167,6 +169,12 @@ def paper_rms(ev, n: int, seed: int) -> np.ndarray:  # noqa: ANN001
     return np.asarray(cache[k]["rms_each"])
 
 
+def optimiser_seed(spec: dict) -> int:
+    """The seed of a stochastic method's run: its draw for optimiser seed 0 (every run before
+    ``--opt-seeds``), draw + 1000 k for optimiser seed k (draws are < 1000)."""
+    return spec["draw"] + 1000 * spec.get("opt_seed", 0)
+
+
 def run_one(spec: dict) -> dict:
     from jaxdsc import presets, scenario, tune
 
@@ -174,8 +182,8 @@ def run_one(spec: dict) -> dict:
     sc = scenario.as_float(presets.yue2017(dt=spec["dt"], t_final=spec["horizon"]))
     train = plants(sc, spec["batch"], spec["draw"], spec.get("corners"))
     kw = {HYPER[spec["method"]]: spec["hyper"]}
-    if spec["method"] in ("cmaes", "random", *SWITCHED):
-        kw["seed"] = spec["draw"]
+    if spec["method"] in STOCHASTIC:
+        kw["seed"] = optimiser_seed(spec)
     if spec.get("switch"):
         kw["after"] = spec["switch"]
     if spec.get("first_batch"):
@@ -251,9 +259,17 @@ def specs(args: argparse.Namespace) -> list[dict]:
             raise SystemExit("--curriculum applies to cmaes+adam alone, without --window or --first-batch")
     if args.schedule_iters is not None and args.schedule_iters < 1:
         raise SystemExit(f"--schedule-iters must be >= 1 (got {args.schedule_iters})")
+    draws = [int(d) for d in args.draws.split(",")]
+    try:
+        opt_seeds = [int(k) for k in args.opt_seeds.split(",")]
+    except ValueError:
+        opt_seeds = []
+    if not opt_seeds or min(opt_seeds) < 0 or len(set(opt_seeds)) < len(opt_seeds) or max(draws) >= 1000:
+        raise SystemExit(f"--opt-seeds takes different integers >= 0 (got {args.opt_seeds!r}), with draws < 1000")
     out = []
-    for rung, method, draw in itertools.product(args.rungs.split(","), args.methods.split(","),
-                                                [int(d) for d in args.draws.split(",")]):
+    for rung, method, draw, k in itertools.product(args.rungs.split(","), args.methods.split(","), draws, opt_seeds):
+        if k and method not in STOCHASTIC:
+            continue  # Adam and L-BFGS from one start on one batch are deterministic: one run per draw
         for h in grid.get(method, [DEFAULT_HYPER[method]]):
             out.append({"rung": rung, "method": method, "hyper": h, "draw": draw, "budget": args.budget,
                         "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "heldout_n": args.heldout_n,
@@ -267,7 +283,8 @@ def specs(args: argparse.Namespace) -> list[dict]:
                         **({"switch": args.switch} if method in SWITCHED else {}),
                         **({"v_limit": args.v_limit} if args.v_limit else {}),
                         **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
-                        **({"corners": True} if args.corners else {})})
+                        **({"corners": True} if args.corners else {}),
+                        **({"opt_seed": k} if k else {})})
     return out
 
 
@@ -667,6 +684,9 @@ def cmd_report(args: argparse.Namespace) -> None:
         + (" Rows `.../CMA-ES on N plants` run their CMA-ES generations on the draw's first N plants "
            "(`tune.Switch(first_batch=N)`); their curves start at the switch, on the whole batch."
            if any(r.get("first_batch") for r in rows) else "")
+        + "".join(sorted({f" The seeded methods ran {n} optimiser seeds per draw (seed draw + 1000 k, k = 0..{n - 1}; "
+                          "`run --opt-seeds`); their medians and IQRs are over all runs, draws × seeds."
+                          for n in [1 + max(r.get("opt_seed", 0) for r in rows)] if n > 1}))
         + " Wall time counts iterations only; compile time is listed apart.",
         "Rows `adam/.../smooth VDOT,CHAT` take the gradient on the smoothed training surrogate "
         "(`tune.Gradient(smooth_vdot=VDOT, smooth_chat=CHAT)`, docs/methods.md); their costs are the exact model's, "
@@ -804,6 +824,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--methods", default="adam,cmaes")
     r.add_argument("--grid", default="", help='hyper-parameter values, e.g. "adam:0.03,0.1;cmaes:0.5,1"')
     r.add_argument("--draws", default="0,1,2")
+    r.add_argument("--opt-seeds", default="0", metavar="K,...",
+                   help="optimiser seeds per draw of the seeded methods (cmaes, random, cmaes+adam, cmaes+lbfgs: "
+                        "seed draw + 1000 K; default 0, the draw itself); Adam and L-BFGS run once per draw")
     r.add_argument("--budget", type=float, default=60.0)
     r.add_argument("--batch", type=int, default=8)
     r.add_argument("--horizon", type=float, default=5.0)

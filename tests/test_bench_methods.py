@@ -53,6 +53,16 @@ def test_run_options_name_their_runs_and_bad_combinations_are_refused(tmp_path):
             _specs("--methods", "cmaes+adam", "--horizon", "10", *bad)
     with pytest.raises(SystemExit):
         _specs("--methods", "cmaes", "--curriculum", "1,5")
+    # optimiser seeds: seed 0 is the run as before (its key and its seed, the draw); the others get their own key
+    # and seed; the deterministic methods run once per draw
+    many = _specs("--methods", "cmaes,cmaes+adam,adam", "--draws", "0,7", "--opt-seeds", "0,2")
+    assert [(s["method"], s["draw"], bm.optimiser_seed(s)) for s in many] == [
+        ("cmaes", 0, 0), ("cmaes", 0, 2000), ("cmaes", 7, 7), ("cmaes", 7, 2007), ("cmaes+adam", 0, 0),
+        ("cmaes+adam", 0, 2000), ("cmaes+adam", 7, 7), ("cmaes+adam", 7, 2007), ("adam", 0, 0), ("adam", 7, 7)]
+    assert bm.key(many[0]) == bm.key(_specs("--methods", "cmaes", "--draws", "0")[0]) == bm.key(many[1])[: -len("|o2")]
+    for bad in (["--opt-seeds", "0,0"], ["--opt-seeds", "-1"], ["--opt-seeds", "x"], ["--draws", "1000"]):
+        with pytest.raises(SystemExit, match="opt-seeds"):
+            _specs("--methods", "cmaes", *bad)
     runs = tmp_path / "runs.jsonl"
     runs.write_text('{"key": "a", "heldout": {"1000": {}, "2000": {}}}\n{"key": "b", "heldout": {"3000": {}, "4000": {}}}\n')
     with pytest.raises(SystemExit, match="held-out samples"):

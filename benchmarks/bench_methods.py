@@ -264,27 +264,30 @@ def specs(args: argparse.Namespace) -> list[dict]:
         opt_seeds = [int(k) for k in args.opt_seeds.split(",")]
     except ValueError:
         opt_seeds = []
-    if not opt_seeds or min(opt_seeds) < 0 or len(set(opt_seeds)) < len(opt_seeds) or max(draws) >= 1000:
-        raise SystemExit(f"--opt-seeds takes different integers >= 0 (got {args.opt_seeds!r}), with draws < 1000")
+    if not opt_seeds or min(opt_seeds) < 0 or len(set(opt_seeds)) < len(opt_seeds):
+        raise SystemExit(f"--opt-seeds takes different integers >= 0 (got {args.opt_seeds!r})")
+    if max(opt_seeds) > 0 and not 0 <= min(draws) <= max(draws) < 1000:
+        raise SystemExit(f"with --opt-seeds the draws must lie in 0..999, so that seeds draw + 1000 k do not collide "
+                         f"(got --draws {args.draws})")
     out = []
-    for rung, method, draw, k in itertools.product(args.rungs.split(","), args.methods.split(","), draws, opt_seeds):
-        if k and method not in STOCHASTIC:
-            continue  # Adam and L-BFGS from one start on one batch are deterministic: one run per draw
-        for h in grid.get(method, [DEFAULT_HYPER[method]]):
-            out.append({"rung": rung, "method": method, "hyper": h, "draw": draw, "budget": args.budget,
-                        "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "heldout_n": args.heldout_n,
-                        "objective": args.objective,
-                        **({"window": args.window} if args.window and method in ADAM else {}),
-                        **({"smooth": smooth} if smooth and method in ADAM else {}),
-                        **({"reject": args.reject} if args.reject and method in ADAM else {}),
-                        **({"schedule": args.schedule_iters} if args.schedule_iters and method in ADAM else {}),
-                        **({"heldout_seeds": seeds} if seeds != list(HELDOUT_SEEDS) else {}),
-                        **({"curriculum": curriculum} if curriculum and method == "cmaes+adam" else {}),
-                        **({"switch": args.switch} if method in SWITCHED else {}),
-                        **({"v_limit": args.v_limit} if args.v_limit else {}),
-                        **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
-                        **({"corners": True} if args.corners else {}),
-                        **({"opt_seed": k} if k else {})})
+    for rung, method, draw in itertools.product(args.rungs.split(","), args.methods.split(","), draws):
+        # Adam and L-BFGS from one start on one batch are deterministic: one run per draw, as seed 0
+        for k in opt_seeds if method in STOCHASTIC else [0]:
+            for h in grid.get(method, [DEFAULT_HYPER[method]]):
+                out.append({"rung": rung, "method": method, "hyper": h, "draw": draw, "budget": args.budget,
+                            "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "heldout_n": args.heldout_n,
+                            "objective": args.objective,
+                            **({"window": args.window} if args.window and method in ADAM else {}),
+                            **({"smooth": smooth} if smooth and method in ADAM else {}),
+                            **({"reject": args.reject} if args.reject and method in ADAM else {}),
+                            **({"schedule": args.schedule_iters} if args.schedule_iters and method in ADAM else {}),
+                            **({"heldout_seeds": seeds} if seeds != list(HELDOUT_SEEDS) else {}),
+                            **({"curriculum": curriculum} if curriculum and method == "cmaes+adam" else {}),
+                            **({"switch": args.switch} if method in SWITCHED else {}),
+                            **({"v_limit": args.v_limit} if args.v_limit else {}),
+                            **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
+                            **({"corners": True} if args.corners else {}),
+                            **({"opt_seed": k} if k else {})})
     return out
 
 
@@ -383,7 +386,8 @@ def cmd_large(args: argparse.Namespace) -> None:
         raise SystemExit("large compares the variants of one rung and budget with one CMA-ES setting (use --methods or a --tag)")
     variants = [(r["draw"], label(r), r["hyper"]) for r in rows]
     if len(set(variants)) < len(variants):
-        raise SystemExit(f"{RUNS} holds several runs of one variant on one draw")
+        raise SystemExit(f"{RUNS} holds several runs of one variant on one draw (optimiser seeds?): large compares "
+                         "one run per draw")
     done = {(r["key"], r["n"], tuple(r["seeds"])) for r in read_jsonl(out)}
     ev = scenario.as_float(presets.yue2017())
     for r in rows[i_part::k_part]:
@@ -478,7 +482,7 @@ def cmd_pair(args: argparse.Namespace) -> None:
     if len(keys) != 2 or any("@" not in k for k in keys):
         raise SystemExit("give --chain LABEL@H twice")
     rows = [r for r in load() if r["rung"] == args.rung and r["budget"] == args.budget]
-    chains = [{r["draw"]: r for r in rows if label(r) == k and r["hyper"] == float(h)}
+    chains = [{r["draw"]: r for r in rows if label(r) == k and r["hyper"] == float(h) and not r.get("opt_seed")}
               for k, h in (c.rsplit("@", 1) for c in keys)]
     if not chains[0] or not chains[1]:
         raise SystemExit(f"no stored {args.rung} runs of {args.budget:g} s with one of those labels and hyper-parameters")
@@ -624,7 +628,8 @@ def chosen(rows: list[dict]) -> dict[tuple, list[dict]]:
     for k, hs in by.items():
         draw = min(min(r["draw"] for r in rs) for rs in hs.values())
         on_grid = {h: [r for r in rs if r["draw"] == draw] for h, rs in hs.items()}
-        best = min((h for h in on_grid if on_grid[h]), key=lambda h: final(on_grid[h][0]))
+        best = min((h for h in on_grid if on_grid[h]),  # on the draw's lowest optimiser seed (0 where there is one)
+                   key=lambda h: final(min(on_grid[h], key=lambda r: r.get("opt_seed", 0))))
         out[k] = hs[best]
     return out
 
@@ -647,6 +652,20 @@ def _order(item: tuple) -> tuple:
 
 def fmt(x: float) -> str:
     return "—" if x is None or not np.isfinite(x) else (f"{x:.3g}" if abs(x) < 1e4 else f"{x:.2e}")
+
+
+def seeds_sentence(rows: list[dict]) -> str:
+    """The report's sentence on optimiser seeds ("" when every draw has one run per variant)."""
+    per = {}  # (method, hyper, draw) -> its optimiser seeds
+    for r in rows:
+        per.setdefault((r["method"], r["hyper"], r["draw"]), set()).add(r.get("opt_seed", 0))
+    counts = sorted({len(ks) for ks in per.values() if len(ks) > 1})
+    if not counts:
+        return ""
+    ks = sorted(set().union(*per.values()))
+    n = str(counts[0]) if len(counts) == 1 else f"{counts[0]} to {counts[-1]}"
+    return (f" The seeded methods ran {n} optimiser seeds per draw (seed draw + 1000 k, k in {', '.join(map(str, ks))}; "
+            "`run --opt-seeds`); their medians and IQRs are over all runs, draws × seeds.")
 
 
 def cmd_report(args: argparse.Namespace) -> None:
@@ -684,9 +703,7 @@ def cmd_report(args: argparse.Namespace) -> None:
         + (" Rows `.../CMA-ES on N plants` run their CMA-ES generations on the draw's first N plants "
            "(`tune.Switch(first_batch=N)`); their curves start at the switch, on the whole batch."
            if any(r.get("first_batch") for r in rows) else "")
-        + "".join(sorted({f" The seeded methods ran {n} optimiser seeds per draw (seed draw + 1000 k, k = 0..{n - 1}; "
-                          "`run --opt-seeds`); their medians and IQRs are over all runs, draws × seeds."
-                          for n in [1 + max(r.get("opt_seed", 0) for r in rows)] if n > 1}))
+        + seeds_sentence(rows)
         + " Wall time counts iterations only; compile time is listed apart.",
         "Rows `adam/.../smooth VDOT,CHAT` take the gradient on the smoothed training surrogate "
         "(`tune.Gradient(smooth_vdot=VDOT, smooth_chat=CHAT)`, docs/methods.md); their costs are the exact model's, "

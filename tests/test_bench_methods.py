@@ -60,9 +60,18 @@ def test_run_options_name_their_runs_and_bad_combinations_are_refused(tmp_path):
         ("cmaes", 0, 0), ("cmaes", 0, 2000), ("cmaes", 7, 7), ("cmaes", 7, 2007), ("cmaes+adam", 0, 0),
         ("cmaes+adam", 0, 2000), ("cmaes+adam", 7, 7), ("cmaes+adam", 7, 2007), ("adam", 0, 0), ("adam", 7, 7)]
     assert bm.key(many[0]) == bm.key(_specs("--methods", "cmaes", "--draws", "0")[0]) == bm.key(many[1])[: -len("|o2")]
-    for bad in (["--opt-seeds", "0,0"], ["--opt-seeds", "-1"], ["--opt-seeds", "x"], ["--draws", "1000"]):
+    assert [(s["method"], bm.optimiser_seed(s)) for s in _specs("--methods", "adam,cmaes", "--opt-seeds", "1,2")] == [
+        ("adam", 0), ("cmaes", 1000), ("cmaes", 2000)]  # Adam still runs once, as seed 0
+    assert len(_specs("--methods", "cmaes", "--draws", "1000")) == 1  # any draw without optimiser seeds
+    for bad in (["--opt-seeds", "0,0"], ["--opt-seeds", "-1"], ["--opt-seeds", "x"], ["--draws", "1000", "--opt-seeds", "0,1"],
+                ["--draws", "-5", "--opt-seeds", "0,1"]):
         with pytest.raises(SystemExit, match="opt-seeds"):
             _specs("--methods", "cmaes", *bad)
+    # the report names the seeds only when a draw has several runs of one variant
+    one = [{"method": "cmaes", "hyper": 0.5, "draw": d} for d in (0, 1)]
+    assert bm.seeds_sentence(one) == ""
+    assert "ran 2 to 3 optimiser seeds per draw" in bm.seeds_sentence(
+        one + [dict(one[0], opt_seed=2), dict(one[1], opt_seed=2), dict(one[1], opt_seed=4)])
     runs = tmp_path / "runs.jsonl"
     runs.write_text('{"key": "a", "heldout": {"1000": {}, "2000": {}}}\n{"key": "b", "heldout": {"3000": {}, "4000": {}}}\n')
     with pytest.raises(SystemExit, match="held-out samples"):

@@ -88,12 +88,17 @@ def read_jsonl(path: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
 
 
+def int_list(text: str) -> list[int]:
+    """The integers of ``A,B,...`` ([] if any is not one)."""
+    try:
+        return [int(x) for x in text.split(",")]
+    except ValueError:
+        return []
+
+
 def seed_pair(text: str, flag: str) -> list[int]:
     """Two different integer seeds from ``A,B`` (SystemExit naming ``flag`` otherwise)."""
-    try:
-        seeds = [int(x) for x in text.split(",")]
-    except ValueError:
-        seeds = []
+    seeds = int_list(text)
     if len(seeds) != 2 or seeds[0] == seeds[1]:
         raise SystemExit(f"{flag} takes two different seeds A,B, integers (got {text!r})")
     return seeds
@@ -260,10 +265,7 @@ def specs(args: argparse.Namespace) -> list[dict]:
     if args.schedule_iters is not None and args.schedule_iters < 1:
         raise SystemExit(f"--schedule-iters must be >= 1 (got {args.schedule_iters})")
     draws = [int(d) for d in args.draws.split(",")]
-    try:
-        opt_seeds = [int(k) for k in args.opt_seeds.split(",")]
-    except ValueError:
-        opt_seeds = []
+    opt_seeds = int_list(args.opt_seeds)
     if not opt_seeds or min(opt_seeds) < 0 or len(set(opt_seeds)) < len(opt_seeds):
         raise SystemExit(f"--opt-seeds takes different integers >= 0 (got {args.opt_seeds!r})")
     if max(opt_seeds) > 0 and not 0 <= min(draws) <= max(draws) < 1000:

@@ -16,6 +16,7 @@ Files in the run folder: ``checkpoint.pkl``, ``log.jsonl``, ``gains.json``, ``tr
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
 import importlib.metadata
@@ -25,7 +26,7 @@ import pickle
 import platform
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -396,10 +397,31 @@ def train(out: str | os.PathLike[str], settings: dict[str, Any], iters: int, *, 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise RunError(f"--out {out} exists and is not a directory")
+    with _locked(out):
+        job = _setup(out, dict(settings), iters, resume, force, say or (lambda _: None), warn or _warn)
+        log = _Log(job, on_iter or (lambda row, best: None))
+        settings, state = job.settings, job.state
+        patience, budget_s = settings["patience"], settings.get("budget_s")
+        if state.it < iters and state.stale < patience:
+            how = f"{settings['mode']} mode" if method_of(settings) in ("adam", "lbfgs", "cmaes+adam") else "derivative-free"
+            job.say(f"optimising {', '.join(job.space.names)} (d = {job.space.size(job.u0)}) with {method_of(settings)} "
+                    f"({how}), iterations {state.it + 1}..{iters}" + (f", budget {budget_s:g} s" if budget_s else "")
+                    + "; compiling first")
+        try:
+            state = tune.optimize(job.space, job.train_b, job.train_w, iters, state=state, patience=patience,
+                                  callback=log, method=job.method, budget_s=budget_s)
+        except KeyboardInterrupt:
+            raise Interrupted(log.path, log.saved_it) from None
+        log.save(state)  # the final state (again, with this session in its metadata; a no-op run also records itself)
+        return _report(job, log, state, iters, evaluation or Evaluation(), init_path)
+
+
+@contextlib.contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """Hold the run folder's lock (one writer per folder); a second writer gets a RunError."""
     try:
         with lock_dir(out):
-            return _train(out, dict(settings), iters, resume, force, evaluation or Evaluation(), say or (lambda _: None),
-                          warn or _warn, on_iter or (lambda row, best: None), init_path)
+            yield
     except DirectoryInUse as e:
         raise RunError(str(e)) from None
 
@@ -408,9 +430,32 @@ def _warn(msg: str) -> None:
     warnings.warn(msg, stacklevel=3)
 
 
-def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force: bool, ev: Evaluation,
-           say: Callable[[str], None], warn: Callable[[str], None],
-           on_iter: Callable[[dict[str, Any], float], None], init_path: str | None) -> TrainResult:
+class _Job(NamedTuple):
+    """What :func:`train` sets up before the optimisation (:func:`_setup`) and reads after it."""
+
+    out: Path
+    settings: dict[str, Any]
+    space: tune.GainSpace
+    weights: tune.CostWeights  # the evaluation's
+    train_w: tune.CostWeights  # the optimiser's (with the training margin)
+    train_sc: Any
+    paper_gains: Any
+    base_gains: Any  # where the optimisation starts, the tuned extras explicit
+    init_filled: tuple[str, ...]
+    u0: dict[str, Any]
+    method: Any
+    train_b: Any
+    state: tune.TuneState  # where this session starts
+    log_rows: list[dict[str, Any]]
+    meta: dict[str, Any]
+    say: Callable[[str], None]
+    warn: Callable[[str], None]
+
+
+def _setup(out: Path, settings: dict[str, Any], iters: int, resume: bool, force: bool,
+           say: Callable[[str], None], warn: Callable[[str], None]) -> _Job:
+    """Check the settings against the checkpoint (``resume``) or the folder, build the gain space,
+    the method and the training plants, and the optimiser state to start from."""
     session_start = now()
     ck_path = out / CHECKPOINT
     ck: dict[str, Any] | None = None
@@ -482,45 +527,54 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
         log_rows = []
         meta = {"started": session_start, "train_wall_s": 0.0, "sessions": [{"start": session_start, "from_iter": 0}]}
 
-    # ---- optimisation -----------------------------------------------------------------------
-    session_it0 = state.it
-    t_session = time.perf_counter()
-    wall0 = float(meta["train_wall_s"])
-    iter_walls: list[float] = []
-    saved_it = [state.it]  # iterations held by the checkpoint on disk
-    t_iter = [time.perf_counter()]
+    return _Job(out, settings, space, weights, train_w, train_sc, paper_gains, base_gains, init_filled, u0, method,
+                train_b, state, log_rows, meta, say, warn)
 
-    def save(st: Any) -> None:
-        save_checkpoint(ck_path, {"format": FORMAT, "settings": settings, "state": tune.state_to_payload(st, method),
-                                  "log": log_rows, "meta": meta})
 
-    def checkpoint(st: Any, row: dict[str, Any]) -> None:
+class _Log:
+    """``tune.optimize``'s callback: after every iteration the log row (with the design it
+    reports), ``log.jsonl`` and the checkpoint, each written atomically (a killed run loses at
+    most the iteration in flight).  ``walls``: each iteration's wall time in this session (the
+    first includes the compilation)."""
+
+    def __init__(self, job: _Job, on_iter: Callable[[dict[str, Any], float], None]) -> None:
+        self.job, self.on_iter, self.path = job, on_iter, job.out / CHECKPOINT
+        self.session_it0 = self.saved_it = job.state.it  # saved_it: iterations held by the checkpoint on disk
+        self.walls: list[float] = []
+        self.t_session = self.t_iter = time.perf_counter()
+        self.wall0 = float(job.meta["train_wall_s"])
+        if job.state.it == 0 and not job.log_rows:
+            self.save(job.state)  # a checkpoint before the first iteration, so that --resume works from the very start
+        write_log(job.out / LOG, job.log_rows)
+
+    def save(self, st: tune.TuneState) -> None:
+        job = self.job
+        save_checkpoint(self.path, {"format": FORMAT, "settings": job.settings,
+                                    "state": tune.state_to_payload(st, job.method), "log": job.log_rows,
+                                    "meta": job.meta})
+
+    def __call__(self, st: tune.TuneState, row: dict[str, Any]) -> None:
+        job = self.job
         t = time.perf_counter()
-        iter_walls.append(t - t_iter[0])
-        t_iter[0] = t
-        g = space.to_gains(st.last_eval, base_gains)  # the design whose cost the row reports
-        meta["train_wall_s"] = wall0 + (t - t_session)
-        log_rows.append(dict(row, best_cost=st.best_cost, stale=st.stale, wall_s=round(iter_walls[-1], 4),
-                             time=now(), gains=tune.design_dict(space, g)))
-        save(st)
-        saved_it[0] = st.it
-        write_log(out / LOG, log_rows)
-        on_iter(row, st.best_cost)
+        self.walls.append(t - self.t_iter)
+        self.t_iter = t
+        g = job.space.to_gains(st.last_eval, job.base_gains)  # the design whose cost the row reports
+        job.meta["train_wall_s"] = self.wall0 + (t - self.t_session)
+        job.log_rows.append(dict(row, best_cost=st.best_cost, stale=st.stale, wall_s=round(self.walls[-1], 4),
+                                 time=now(), gains=tune.design_dict(job.space, g)))
+        self.save(st)
+        self.saved_it = st.it
+        write_log(job.out / LOG, job.log_rows)
+        self.on_iter(row, st.best_cost)
 
-    if state.it == 0 and not log_rows:
-        save(state)  # a checkpoint before the first iteration, so that --resume works from the very start
-    write_log(out / LOG, log_rows)
+
+def _report(job: _Job, log: _Log, state: tune.TuneState, iters: int, ev: Evaluation, init_path: str | None) -> TrainResult:
+    """Evaluate the paper's and the tuned design (training, held-out and nominal plants), draw the
+    figures and write gains.json."""
+    out, settings, space, u0, base_gains, paper_gains = job.out, job.settings, job.space, job.u0, job.base_gains, job.paper_gains
+    weights, train_w, train_sc, train_b, meta, say = job.weights, job.train_w, job.train_sc, job.train_b, job.meta, job.say
+    preset, seed, batch_n = settings["preset"], settings["seed"], settings["batch"]
     patience, budget_s = settings["patience"], settings.get("budget_s")
-    if state.it < iters and state.stale < patience:
-        how = f"{settings['mode']} mode" if method_of(settings) in ("adam", "lbfgs", "cmaes+adam") else "derivative-free"
-        say(f"optimising {', '.join(space.names)} (d = {space.size(u0)}) with {method_of(settings)} ({how}), "
-            f"iterations {state.it + 1}..{iters}" + (f", budget {budget_s:g} s" if budget_s else "") + "; compiling first")
-    try:
-        state = tune.optimize(space, train_b, train_w, iters, state=state, patience=patience, callback=checkpoint,
-                              method=method, budget_s=budget_s)
-    except KeyboardInterrupt:
-        raise Interrupted(ck_path, saved_it[0]) from None
-    save(state)  # the final state (again, with this session in its metadata; a no-op run also records itself)
     stopped = "patience" if state.stale >= patience else "iters" if state.it >= iters else "budget"
     if not state.history:
         raise RunError("no iteration was run")
@@ -581,7 +635,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
     eval_wall = time.perf_counter() - t0 + eval_wall_paper
     tuned_warnings = observer_warnings(tuned_gains, presets.LMI_DATA.get(preset))
     for w in tuned_warnings:
-        warn(f"tuned design: {w}")
+        job.warn(f"tuned design: {w}")
 
     title = f"{preset}, nominal plant, dt = {eval_dt:g} s, T = {ev.horizon:g} s: paper vs tuned gains"
     two = {k: nominal_runs[k] for k in ("paper", "tuned")}
@@ -590,13 +644,13 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
                                   v_limit=float(weights.v_limit))]
 
     # ---- simulation counts ------------------------------------------------------------------
-    walls_warm = iter_walls[1:] if len(iter_walls) > 1 else iter_walls
+    walls_warm = log.walls[1:] if len(log.walls) > 1 else log.walls
     sims: dict[str, Any] = {
         "unit": "one closed-loop simulation of one plant over the training horizon "
                 f"({train_sc.config.steps} RK4 steps) unless stated",
         "gradient": {
             "iterations": state.it,
-            "iterations_this_session": state.it - session_it0,
+            "iterations_this_session": state.it - log.session_it0,
             "simulations": state.it * batch_n,  # forward mode: value and tangents in one pass
             "kind": ("each a forward pass plus a reverse (adjoint) pass, which recomputes the RK stages of every "
                      "step (and for long or large batches the trajectory segment by segment from a tape), so one is "
@@ -635,7 +689,7 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
         "tuned": tune.gains_to_dict(tuned_gains),
         "paper": tune.gains_to_dict(paper_gains),
         **({"start": tune.gains_to_dict(base_gains), "init": init_path,
-            "init_filled": list(init_filled)} if "init" in settings else {}),
+            "init_filled": list(job.init_filled)} if "init" in settings else {}),
         "baseline": tune.gains_to_dict(baseline["gains"]) if baseline is not None else None,
         "optimisation": {
             "iterations": state.it, "stopped_by": stopped, "best_iter": best_iter,
@@ -666,4 +720,4 @@ def _train(out: Path, settings: dict[str, Any], iters: int, resume: bool, force:
     table = [(data, label, results[key][label]) for data, key in (("train", "train"), ("held-out", "heldout"))
              for label in designs]
     table += [("nominal", label, dict(st, rms_z1=st["rms_z1_exact"])) for label, st in nominal.items()]
-    return TrainResult({"format": FORMAT, **doc}, table, [ck_path, out / LOG, path, *figs])
+    return TrainResult({"format": FORMAT, **doc}, table, [log.path, out / LOG, path, *figs])

@@ -547,7 +547,7 @@ def evaluate_population(space: GainSpace, U: dict[str, Array], batch: Scenario, 
     numbers are those of one call (each candidate's loops are the same; tests/test_methods.py)."""
     f = population_cost(space)
     parts = min(sim.check_workers(workers), jax.tree.leaves(U)[0].shape[0])
-    return sim.map_parts(lambda c: f(c, batch, w), U, parts, parts)
+    return sim.map_parts(functools.partial(f, batch=batch, w=w), U, parts, parts)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -614,11 +614,24 @@ class _JittedStep:
     (u, opt_state, train, w) -> (J, aux, grad, u_next, opt_state), compiled in :meth:`warmup`, and
     the state saved as its list of leaves."""
 
+    exact = True  # the gradient is taken on the training problem itself (no surrogate to score apart)
+
     def init(self, u: dict[str, Array]) -> Any:
         return self.opt.init(u)
 
+    def _inner(self, opt_state: Any) -> Any:
+        """The optax state within the method's state."""
+        return opt_state
+
     def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
-        _warm(self._f(space), u, opt_state, train, w)
+        """Compile (and run, results discarded) the step for the start and for the state after one
+        update (whose optimiser state may differ in dtype or weak type from the initial one), and
+        the exact batch cost if the gradient is a surrogate's."""
+        f = self._f(space)
+        out = f(u, self._inner(opt_state), train, w)
+        jax.block_until_ready(f(out[3], out[4], train, w))
+        if not self.exact:
+            jax.block_until_ready(batch_cost(space)(u, train, w))
 
     def payload(self, opt_state: Any) -> Any:
         return [np.asarray(x) for x in jax.tree.leaves(opt_state)]
@@ -677,10 +690,8 @@ class Gradient(_JittedStep):
         f = jnp.result_type(float)  # the dtype of the costs (float64 under jax_enable_x64)
         return {"opt": self.opt.init(u), "best_u": u, "best": jnp.asarray(jnp.inf, f), "scale": jnp.asarray(1.0, f)}
 
-    def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
-        _warm(self._f(space), u, opt_state if self.reject is None else opt_state["opt"], train, w)
-        if not self.exact:
-            jax.block_until_ready(batch_cost(space)(u, train, w))
+    def _inner(self, opt_state: Any) -> Any:
+        return opt_state if self.reject is None else opt_state["opt"]
 
     def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
         guard = opt_state if self.reject is not None else None
@@ -690,7 +701,7 @@ class Gradient(_JittedStep):
             row.update(_row(aux))
             if guard is not None and self._rejects(j, guard):
                 return self._back(u, j, guard, _nb(train), row)
-        jg, auxg, grad, u_next, inner = self._f(space)(u, opt_state if guard is None else guard["opt"], train, w)
+        jg, auxg, grad, u_next, inner = self._f(space)(u, self._inner(opt_state), train, w)
         row = dict(_row(auxg), grad_norm=float(optax.tree.norm(grad)), **row)
         sims = _nb(train)
         if self.exact:
@@ -756,15 +767,8 @@ def _gradient_iteration(space: GainSpace, method: Gradient, u: dict, opt_state: 
     # the adjoint is chosen for the whole batch: its parts run at the same time, so their memory adds up
     per, update = _gradient_programs(space, method, gradient_adjoint(method.adjoint, batch))
     parts = min(sim.check_workers(method.workers), _nb(batch))
-    j, aux, grad = sim.map_parts(lambda b: per(u, b, w), batch, parts, parts)
+    j, aux, grad = sim.map_parts(functools.partial(per, u, w=w), batch, parts, parts)
     return update(u, opt_state, j, aux, grad)
-
-
-def _warm(f: Callable, u: dict, opt_state: Any, train: Scenario, w: CostWeights) -> None:
-    """Compile (and run, results discarded) a jitted step for the start and for the state after
-    one update (whose optimiser state may differ in dtype or weak type from the initial one)."""
-    out = f(u, opt_state, train, w)
-    jax.block_until_ready(f(out[3], out[4], train, w))
 
 
 def _restore_leaves(template: Any, leaves: Any) -> Any:

@@ -11,13 +11,14 @@ import importlib.util
 import json
 import math
 import pickle
+import traceback
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import jaxdsc
-from jaxdsc import montecarlo, runs, tune
+from jaxdsc import montecarlo, runs, sim, tune
 
 ROOT = Path(__file__).resolve().parents[1]
 # forward mode on two gains compiles in about half the time of the default reverse mode on seven
@@ -260,7 +261,7 @@ def test_init_fine_tunes_from_an_earlier_run(full_run: Path, tmp_path: Path,
     assert "--init" in capsys.readouterr().err
 
 
-def test_cmaes_with_rules_budget_and_resume_refusal(tmp_path: Path) -> None:
+def test_cmaes_with_rules_budget_and_resume_refusal(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """--method cmaes on gains + the rule base + θ̂(0) under a wall-clock budget, end to end; the run
     records method, d, budget, wall and compile time; a resume with another method is refused."""
     out = tmp_path / "cma"
@@ -279,9 +280,10 @@ def test_cmaes_with_rules_budget_and_resume_refusal(tmp_path: Path) -> None:
     assert all(b > a for a, b in zip(c, c[1:], strict=False))  # ordered centres
     assert d["settings"]["method"] == "cmaes" and d["settings"]["bounds"]["theta0"] is None
     # resuming with another method is refused, naming the setting
-    with pytest.raises(cli.SettingsError, match="method"):
-        cli.run(cli.build_parser().parse_args([*args[:-6], "--method", "random", "--budget-s", "0.5", "--iters", "50",
-                                               "--out", str(out), "--resume"]))
+    capsys.readouterr()
+    assert cli.main([*args[:-6], "--method", "random", "--budget-s", "0.5", "--iters", "50", "--out", str(out),
+                     "--resume"]) == 2
+    assert "\n  method: checkpoint 'cmaes', now 'random'" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("controller", [pytest.param("backstepping", marks=pytest.mark.slow), "pid"])  # 90 s vs 27 s
@@ -361,3 +363,47 @@ def test_corners_option_puts_the_first_training_plants_at_the_initial_states_cor
     np.testing.assert_array_equal(np.asarray(batch.x0)[4:], np.asarray(plain.x0)[4:])
     assert cli.main([*TINY, "--iters", "1", "--corners", "--out", str(tmp_path / "c")]) == 2
     assert "training batch: with_corners: the batch needs at least 4 loops" in capsys.readouterr().err
+
+
+class _Traced(BaseException):
+    """Raised by the stand-in for sim._advance the first time it is traced, carrying the stack."""
+
+
+def _path_to_advance(monkeypatch: pytest.MonkeyPatch, argv: list[str]) -> list[str]:
+    """The functions of jaxdsc/ and tuning/ from the command's ``main`` to ``sim._advance``, in call
+    order, when the command first traces the step (the run stops there, before anything compiles).
+    Where the step is traced in a worker thread (sim.map_threads), the calling thread's frames down
+    to the pool come first.  JAX's, the standard library's and this test's frames are left out."""
+    caller: list[traceback.FrameSummary] = []
+    real = sim.map_threads
+
+    def map_threads(*a, **k):  # noqa: ANN002, ANN003, ANN202
+        caller[:] = traceback.extract_stack()
+        return real(*a, **k)
+
+    def advance(*a, **k):  # noqa: ANN002, ANN003, ANN202
+        raise _Traced(traceback.extract_stack())
+
+    monkeypatch.setattr(sim, "map_threads", map_threads)
+    monkeypatch.setattr(sim, "_advance", advance)
+    with pytest.raises(_Traced) as e:
+        cli.main(argv)
+    stack = e.value.args[0]
+    if not any(f.name == "main" and f.filename.endswith("optimize_gains.py") for f in stack):
+        stack = caller + stack  # traced in a worker thread
+    ours = [f for f in stack if Path(f.filename).parent.name in ("jaxdsc", "tuning")]
+    first = next(i for i, f in enumerate(ours) if f.name == "main")
+    return [f"{Path(f.filename).stem}.{f.name}" for f in ours[first:]] + ["sim._advance"]
+
+
+@pytest.mark.parametrize("method, most", [("adam", 17), ("cmaes", 15)])
+def test_call_depth_from_the_command_to_the_step(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                 method: str, most: int) -> None:
+    """The Python function boundaries from ``main`` to the RK4 step when tuning, measured (docs/architecture.md,
+    "From a flag to the RK4 step"): not more than today's (issue #14 asks for 6)."""
+    # a horizon of its own: the first trace of the step must happen in this test, not hit another test's cache
+    argv = ["--method", method, "--horizon", "0.17", "--dt", "1e-3", "--batch", "4", "--tune", "lam,tau",
+            "--iters", "1", "--quiet", "--out", str(tmp_path / method)]
+    path = _path_to_advance(monkeypatch, argv)
+    assert path[0] == "optimize_gains.main" and "tune.optimize" in path and "adjoint.run" in path, path
+    assert len(path) - 1 <= most, " -> ".join(path)

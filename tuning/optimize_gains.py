@@ -304,7 +304,10 @@ def _method_options(args: argparse.Namespace) -> dict[str, Any]:
     return {"objective": args.objective, "mode": args.mode}
 
 
-def run(args: argparse.Namespace) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status (0 ok, 2 bad options/checkpoint, 130 interrupted)."""
+    args = build_parser().parse_args(argv)
+
     def say(msg: str) -> None:
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
@@ -312,16 +315,23 @@ def run(args: argparse.Namespace) -> int:
     def warn(msg: str) -> None:
         print(f"{PROG}: warning: {msg}", file=sys.stderr, flush=True)
 
-    settings = _train_settings(args)
     progress = Progress(args.iters, 0, args.quiet)
     try:
-        res = runs.train(args.out, settings, args.iters, resume=args.resume, force=args.force,
+        res = runs.train(args.out, _train_settings(args), args.iters, resume=args.resume, force=args.force,
                          evaluation=runs.Evaluation(args.eval_horizon, args.eval_dt, args.eval_batch, args.baseline),
                          say=say, warn=warn, on_iter=progress.update,
                          init_path=str(args.init) if args.init is not None else None)
     except runs.Interrupted as e:
         progress.close()
         print(f"\ninterrupted; {e.path} holds {e.saved} iteration(s) — rerun with --resume to continue", file=sys.stderr)
+        return 130
+    except SettingsError as e:
+        progress.close()
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:  # outside the optimisation loop (which reports its own interruption)
+        progress.close()
+        print(f"\n{PROG}: interrupted; --resume continues from the last checkpoint", file=sys.stderr)
         return 130
     progress.close()
     print(f"\nbefore (paper) / after (tuned) — train: {args.batch} plants, {args.horizon:g} s; held-out: "
@@ -330,19 +340,6 @@ def run(args: argparse.Namespace) -> int:
     for p in res.files:
         say(f"  wrote {p}")
     return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit status (0 ok, 2 bad options/checkpoint, 130 interrupted)."""
-    args = build_parser().parse_args(argv)
-    try:
-        return run(args)
-    except SettingsError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:  # outside the optimisation loop (which reports its own interruption)
-        print(f"\n{PROG}: interrupted; --resume continues from the last checkpoint", file=sys.stderr)
-        return 130
 
 
 if __name__ == "__main__":

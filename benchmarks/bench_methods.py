@@ -264,7 +264,9 @@ def specs(args: argparse.Namespace) -> list[dict]:
             raise SystemExit("--curriculum applies to cmaes+adam alone, without --window or --first-batch")
     if args.schedule_iters is not None and args.schedule_iters < 1:
         raise SystemExit(f"--schedule-iters must be >= 1 (got {args.schedule_iters})")
-    draws = [int(d) for d in args.draws.split(",")]
+    draws = int_list(args.draws)
+    if not draws:
+        raise SystemExit(f"--draws takes integers A,B,... (got {args.draws!r})")
     opt_seeds = int_list(args.opt_seeds)
     if not opt_seeds or min(opt_seeds) < 0 or len(set(opt_seeds)) < len(opt_seeds):
         raise SystemExit(f"--opt-seeds takes different integers >= 0 (got {args.opt_seeds!r})")

@@ -67,6 +67,9 @@ def test_run_options_name_their_runs_and_bad_combinations_are_refused(tmp_path):
                 ["--draws", "-5", "--opt-seeds", "0,1"]):
         with pytest.raises(SystemExit, match="opt-seeds"):
             _specs("--methods", "cmaes", *bad)
+    for bad in ("x", "0,,1", ""):
+        with pytest.raises(SystemExit, match="--draws takes integers"):
+            _specs("--methods", "cmaes", "--draws", bad)
     # the report names the seeds only when a draw has several runs of one variant
     one = [{"method": "cmaes", "hyper": 0.5, "draw": d} for d in (0, 1)]
     assert bm.seeds_sentence(one) == ""

@@ -372,8 +372,9 @@ class _Traced(BaseException):
 def _path_to_advance(monkeypatch: pytest.MonkeyPatch, argv: list[str]) -> list[str]:
     """The functions of jaxdsc/ and tuning/ from the command's ``main`` to ``sim._advance``, in call
     order, when the command first traces the step (the run stops there, before anything compiles).
-    Where the step is traced in a worker thread (sim.map_threads), the calling thread's frames down
-    to the pool come first.  JAX's, the standard library's and this test's frames are left out."""
+    Where the step is traced in a worker thread, the calling thread's frames down to ``sim.map_threads``
+    come first (its generator hands the work to the pool; its frame is on neither thread's stack when
+    the worker runs), then the worker's.  JAX's, the standard library's and this test's frames are left out."""
     caller: list[traceback.FrameSummary] = []
     real = sim.map_threads
 
@@ -384,19 +385,22 @@ def _path_to_advance(monkeypatch: pytest.MonkeyPatch, argv: list[str]) -> list[s
     def advance(*a, **k):  # noqa: ANN002, ANN003, ANN202
         raise _Traced(traceback.extract_stack())
 
+    def ours(frames: list[traceback.FrameSummary]) -> list[str]:
+        return [f"{Path(f.filename).stem}.{f.name}" for f in frames
+                if any(Path(f.filename).resolve().is_relative_to(ROOT / d) for d in ("jaxdsc", "tuning"))]
+
     monkeypatch.setattr(sim, "map_threads", map_threads)
     monkeypatch.setattr(sim, "_advance", advance)
     with pytest.raises(_Traced) as e:
         cli.main(argv)
-    stack = e.value.args[0]
-    if not any(f.name == "main" and f.filename.endswith("optimize_gains.py") for f in stack):
-        stack = caller + stack  # traced in a worker thread
-    ours = [f for f in stack if Path(f.filename).parent.name in ("jaxdsc", "tuning")]
-    first = next(i for i, f in enumerate(ours) if f.name == "main")
-    return [f"{Path(f.filename).stem}.{f.name}" for f in ours[first:]] + ["sim._advance"]
+    path = ours(e.value.args[0])
+    if "optimize_gains.main" not in path:  # traced in a worker thread
+        path = ours(caller) + ["sim.map_threads"] + path
+    assert "optimize_gains.main" in path, path
+    return path[path.index("optimize_gains.main"):] + ["sim._advance"]
 
 
-@pytest.mark.parametrize("method, most", [("adam", 17), ("cmaes", 15)])
+@pytest.mark.parametrize("method, most", [("adam", 18), ("cmaes", 16)])
 def test_call_depth_from_the_command_to_the_step(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                                  method: str, most: int) -> None:
     """The Python function boundaries from ``main`` to the RK4 step when tuning, measured (docs/architecture.md,

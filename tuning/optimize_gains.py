@@ -315,30 +315,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     def warn(msg: str) -> None:
         print(f"{PROG}: warning: {msg}", file=sys.stderr, flush=True)
 
-    progress = Progress(args.iters, 0, args.quiet)
     try:
-        res = runs.train(args.out, _train_settings(args), args.iters, resume=args.resume, force=args.force,
-                         evaluation=runs.Evaluation(args.eval_horizon, args.eval_dt, args.eval_batch, args.baseline),
-                         say=say, warn=warn, on_iter=progress.update,
-                         init_path=str(args.init) if args.init is not None else None)
+        settings = _train_settings(args)  # (options refused before the progress bar appears)
+        progress = Progress(args.iters, 0, args.quiet)
+        try:
+            res = runs.train(args.out, settings, args.iters, resume=args.resume, force=args.force,
+                             evaluation=runs.Evaluation(args.eval_horizon, args.eval_dt, args.eval_batch, args.baseline),
+                             say=say, warn=warn, on_iter=progress.update,
+                             init_path=str(args.init) if args.init is not None else None)
+        finally:
+            progress.close()
+        print(f"\nbefore (paper) / after (tuned) — train: {args.batch} plants, {args.horizon:g} s; held-out: "
+              f"{args.eval_batch} plants, {args.eval_horizon:g} s; nominal: {args.eval_horizon:g} s")
+        print(runs.format_table(res.table))
+        for p in res.files:
+            say(f"  wrote {p}")
     except runs.Interrupted as e:
-        progress.close()
         print(f"\ninterrupted; {e.path} holds {e.saved} iteration(s) — rerun with --resume to continue", file=sys.stderr)
         return 130
     except SettingsError as e:
-        progress.close()
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # outside the optimisation loop (which reports its own interruption)
-        progress.close()
         print(f"\n{PROG}: interrupted; --resume continues from the last checkpoint", file=sys.stderr)
         return 130
-    progress.close()
-    print(f"\nbefore (paper) / after (tuned) — train: {args.batch} plants, {args.horizon:g} s; held-out: "
-          f"{args.eval_batch} plants, {args.eval_horizon:g} s; nominal: {args.eval_horizon:g} s")
-    print(runs.format_table(res.table))
-    for p in res.files:
-        say(f"  wrote {p}")
     return 0
 
 

@@ -50,6 +50,8 @@ HYPER = {"adam": "lr", "lbfgs": "max_step", "cmaes": "sigma0", "random": "scale"
          "cmaes+lbfgs": "max_step"}
 LADDER_D = {"d10": 10, "d17": 17, "d45": 45, "d125": 125}  # d of each rung on yue2017
 CUTS = (60.0, 120.0, 300.0)  # earlier budgets the S table also reads off a longer run
+S_TARGETS = (1, 3, 10)  # issue #13: S(10) >= 1, S(50) >= 3, S(150) >= 10
+HELDOUT_TARGET = 0.8  # issue #13: the gradient's held-out mean cost <= 0.8x CMA-ES's at d ~ 150
 STOCHASTIC = ("cmaes", "random", "cmaes+adam", "cmaes+lbfgs")  # seeded methods (--opt-seeds; Adam and L-BFGS are not)
 GRADIENT = ("adam", "lbfgs", "cmaes+adam", "cmaes+lbfgs")  # the methods that take gradient steps (objective, S's numerator)
 ADAM = ("adam", "cmaes+adam")  # the methods that take --window, --smooth and --reject (tune.Gradient's options)
@@ -685,8 +687,10 @@ def seed_bootstrap(g: list[dict], c: list[dict], n: int = 2000, seed: int = 0) -
 
 
 def seed_table(g: list[dict], c: list[dict]) -> list[str]:
-    """The report's rows per draw for a variant run with several optimiser seeds, and the bootstrap's 90 %
-    intervals over all of them (lines of a markdown table, with its header)."""
+    """The report's rows per draw for a variant run with several optimiser seeds, the bootstrap's 90 %
+    intervals over all of them (lines of a markdown table, with its header), and a sentence with the share
+    of the bootstrap's resamples that meet each of #13's thresholds (:data:`S_TARGETS`, a held-out ratio
+    <= :data:`HELDOUT_TARGET`)."""
     lines = ["| draw | runs (gradient / CMA-ES) | S | held-out ratio grad/CMA-ES (pooled) |", "|---|---|---|---|"]
     for d in sorted({r["draw"] for r in g} & {r["draw"] for r in c}):
         gd, cd = [r for r in g if r["draw"] == d], [r for r in c if r["draw"] == d]
@@ -697,6 +701,9 @@ def seed_table(g: list[dict], c: list[dict]) -> list[str]:
     lines.append(f"| all, two-level bootstrap 90 % (draws, then runs within each; {len(bs)} resamples) | {len(g)} / {len(c)} | "
                  f"{speedup(g, c)[0]:.2f} ({s5:.2f}–{s95:.2f}) | {pooled_heldout(g) / pooled_heldout(c):.2f} "
                  f"({h5:.2f}–{h95:.2f}) |")
+    shares = ", ".join(f"S ≥ {t:g} in {np.mean(bs >= t):.0%}" for t in S_TARGETS)
+    lines += ["", f"Issue #13's thresholds in the bootstrap's resamples: {shares}; a held-out ratio ≤ {HELDOUT_TARGET:g} "
+              f"in {np.mean(bh <= HELDOUT_TARGET):.0%}."]
     return lines
 
 

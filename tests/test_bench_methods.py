@@ -7,6 +7,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -134,4 +135,8 @@ def test_seed_table_per_draw_and_bootstrap():
     assert s.min() <= s_all <= s.max() and s.min() < s.max() and h.min() == 0.5 and h.max() == 1.5
     s, h = bm.seed_bootstrap([dict(g[0], draw=d) for d in (0, 0, 1, 1)], c, n=50)
     assert (s == 8.0).all() and (h == 0.5).all()
-    assert table[-1].startswith("| all, two-level bootstrap 90 %") and f"| {s_all:.2f} (" in table[-1]
+    assert table[-3].startswith("| all, two-level bootstrap 90 %") and f"| {s_all:.2f} (" in table[-3]
+    s, h = bm.seed_bootstrap(g, c)  # the table's resamples
+    assert table[-1] == (f"Issue #13's thresholds in the bootstrap's resamples: S ≥ 1 in 100%, S ≥ 3 in {np.mean(s >= 3):.0%}, "
+                         f"S ≥ 10 in 0%; a held-out ratio ≤ 0.8 in {np.mean(h <= 0.8):.0%}.")
+    assert 0 < np.mean(s >= 3) < 1 and 0 < np.mean(h <= 0.8) < 1  # S is 2 or 8 per draw, the held-out ratio 0.5 or 1.5

@@ -547,7 +547,7 @@ def evaluate_population(space: GainSpace, U: dict[str, Array], batch: Scenario, 
     numbers are those of one call (each candidate's loops are the same; tests/test_methods.py)."""
     f = population_cost(space)
     parts = min(sim.check_workers(workers), jax.tree.leaves(U)[0].shape[0])
-    return sim.map_parts(functools.partial(f, batch=batch, w=w), U, parts, parts)
+    return sim.map_parts(lambda c: f(c, batch, w), U, parts, parts)  # positional: population_cost's own calls share its trace
 
 
 # ----------------------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ sim.rollout per static configuration) are built once for the whole module.
 
 from __future__ import annotations
 
+import concurrent.futures
 import importlib.util
 import json
 import math
@@ -372,35 +373,38 @@ class _Traced(BaseException):
 def _path_to_advance(monkeypatch: pytest.MonkeyPatch, argv: list[str]) -> list[str]:
     """The functions of jaxdsc/ and tuning/ from the command's ``main`` to ``sim._advance``, in call
     order, when the command first traces the step (the run stops there, before anything compiles).
-    Where the step is traced in a worker thread, the calling thread's frames down to ``sim.map_threads``
-    come first (its generator hands the work to the pool; its frame is on neither thread's stack when
-    the worker runs), then the worker's.  JAX's, the standard library's and this test's frames are left out."""
-    caller: list[traceback.FrameSummary] = []
-    real = sim.map_threads
+    Where the step is traced in a worker thread, the calling thread's frames at the hand-over to the pool
+    (``ThreadPoolExecutor.submit`` from ``sim.map_threads``) come first, then the worker's.  JAX's, the
+    standard library's and this test's frames are left out, and so are comprehensions' (Python 3.12 inlines them)."""
+    handed: list[traceback.FrameSummary] = []
+    submit = concurrent.futures.ThreadPoolExecutor.submit
 
-    def map_threads(*a, **k):  # noqa: ANN002, ANN003, ANN202
-        caller[:] = traceback.extract_stack()
-        return real(*a, **k)
+    def recording_submit(pool, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
+        stack = traceback.extract_stack()
+        if not handed and any(f.name == "map_threads" for f in stack):
+            handed[:] = stack
+        return submit(pool, *a, **k)
 
     def advance(*a, **k):  # noqa: ANN002, ANN003, ANN202
         raise _Traced(traceback.extract_stack())
 
     def ours(frames: list[traceback.FrameSummary]) -> list[str]:
         return [f"{Path(f.filename).stem}.{f.name}" for f in frames
-                if any(Path(f.filename).resolve().is_relative_to(ROOT / d) for d in ("jaxdsc", "tuning"))]
+                if f.name not in ("<listcomp>", "<dictcomp>", "<setcomp>", "<genexpr>")
+                and any(Path(f.filename).resolve().is_relative_to(ROOT / d) for d in ("jaxdsc", "tuning"))]
 
-    monkeypatch.setattr(sim, "map_threads", map_threads)
+    monkeypatch.setattr(concurrent.futures.ThreadPoolExecutor, "submit", recording_submit)
     monkeypatch.setattr(sim, "_advance", advance)
     with pytest.raises(_Traced) as e:
         cli.main(argv)
     path = ours(e.value.args[0])
     if "optimize_gains.main" not in path:  # traced in a worker thread
-        path = ours(caller) + ["sim.map_threads"] + path
+        path = ours(handed) + path
     assert "optimize_gains.main" in path, path
     return path[path.index("optimize_gains.main"):] + ["sim._advance"]
 
 
-@pytest.mark.parametrize("method, most", [("adam", 18), ("cmaes", 16)])
+@pytest.mark.parametrize("method, most", [("adam", 18), ("cmaes", 17)])
 def test_call_depth_from_the_command_to_the_step(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                                  method: str, most: int) -> None:
     """The Python function boundaries from ``main`` to the RK4 step when tuning, measured (docs/architecture.md,

@@ -370,7 +370,8 @@ def cmd_reeval(args: argparse.Namespace) -> None:
 def cmd_large(args: argparse.Namespace) -> None:
     """Score each stored run's best design on two more held-out samples of ``args.n`` plants (the issue's
     protocol asks 256; the runs were scored on 64), seeds ``args.seeds``, and print per draw each method's
-    mean held-out cost and the ratio of every gradient method to CMA-ES.  Scores are appended to
+    mean held-out cost and the ratio of every gradient method to CMA-ES (with several optimiser seeds per draw,
+    the report's seed table on these samples: :func:`large_seed_tables`).  Scores are appended to
     ``methods_large_TAG.jsonl`` one design at a time, so a rerun resumes; ``--part i/k`` scores every k-th
     design from the i-th, so that k processes (each pinned to a core with ``taskset``) split the work; the
     table is printed by a call without ``--part``."""
@@ -390,10 +391,10 @@ def cmd_large(args: argparse.Namespace) -> None:
         raise SystemExit(f"--seeds {args.seeds}: the runs were scored on these held-out samples already")
     if len({(r["rung"], r["budget"]) for r in rows}) != 1 or len({r["hyper"] for r in rows if r["method"] == "cmaes"}) != 1:
         raise SystemExit("large compares the variants of one rung and budget with one CMA-ES setting (use --methods or a --tag)")
-    variants = [(r["draw"], label(r), r["hyper"]) for r in rows]
+    variants = [(r["draw"], label(r), r["hyper"], r.get("opt_seed", 0)) for r in rows]
     if len(set(variants)) < len(variants):
-        raise SystemExit(f"{RUNS} holds several runs of one variant on one draw (optimiser seeds?): large compares "
-                         "one run per draw")
+        raise SystemExit(f"{RUNS} holds several runs of one variant on one draw with one optimiser seed: large "
+                         "compares one run per draw and seed")
     done = {(r["key"], r["n"], tuple(r["seeds"])) for r in read_jsonl(out)}
     ev = scenario.as_float(presets.yue2017())
     for r in rows[i_part::k_part]:
@@ -408,6 +409,9 @@ def cmd_large(args: argparse.Namespace) -> None:
     if k_part > 1:
         return
     scored = {r["key"]: r for r in read_jsonl(out) if r["n"] == args.n and r["seeds"] == seeds}
+    if len({r.get("opt_seed", 0) for r in rows}) > 1:  # several optimiser seeds per draw: the report's seed table
+        large_seed_tables(rows, scored, args.n)
+        return
     many = len({(label(r), r["hyper"]) for r in rows}) > len({label(r) for r in rows})  # several values of one variant
     by = {}  # (draw, variant) -> mean held-out cost over the two samples; CMA-ES's row is "cmaes"
     for r in rows:
@@ -429,6 +433,20 @@ def cmd_large(args: argparse.Namespace) -> None:
     print("| median | " + " | ".join(f"{med[lab]:.4f}" for lab in labs) + " | "
           + " | ".join(f"{med[lab] / med['cmaes']:.2f} of the medians, {ratio[lab]:.2f} per draw" for lab in labs[1:])
           + " |")
+
+
+def large_seed_tables(rows: list[dict], scored: dict[str, dict], n: int) -> None:
+    """Print, for each gradient variant run with several optimiser seeds, the report's per-draw table and
+    two-level bootstrap (:func:`seed_table`) with every run's held-out cost taken from the ``n``-plant samples
+    in ``scored`` (its S column is the report's: it reads the training curves only).  Runs not scored yet
+    are left out and counted."""
+    have = [dict(r, heldout=scored[r["key"]]["heldout"]) for r in rows if r["key"] in scored]
+    print(f"{len(have)} of {len(rows)} runs scored on the {n}-plant samples")
+    c = [r for r in have if r["method"] == "cmaes"]
+    for lab in sorted({label(r) for r in have if r["method"] in GRADIENT}):
+        g = [r for r in have if label(r) == lab]
+        print(f"\n{lab} against CMA-ES, held-out on the {n}-plant samples:\n")
+        print("\n".join(seed_table(g, c)))
 
 
 def cmd_rescore(args: argparse.Namespace) -> None:

@@ -140,3 +140,27 @@ def test_seed_table_per_draw_and_bootstrap():
     assert table[-1] == (f"Issue #13's thresholds in the bootstrap's resamples: S ≥ 1 in 100%, S ≥ 3 in {np.mean(s >= 3):.0%}, "
                          f"S ≥ 10 in 0%; a held-out ratio ≤ 0.8 in {np.mean(h <= 0.8):.0%}.")
     assert 0 < np.mean(s >= 3) < 1 and 0 < np.mean(h <= 0.8) < 1  # S is 2 or 8 per draw, the held-out ratio 0.5 or 1.5
+
+
+def test_large_with_optimiser_seeds_tables_the_larger_samples(tmp_path, monkeypatch, capsys):
+    """Runs with several optimiser seeds per draw: ``large`` prints the seed table with every run's held-out cost
+    read from the larger samples (here all scored already, so nothing is simulated), not from the runs' own."""
+    import json
+
+    runs = tmp_path / "methods_runs_t.jsonl"
+    monkeypatch.setattr(bm, "RUNS", runs)
+    rows, scores = [], []
+    for method, hyper, cost in (("cmaes", 0.5, 2.0), ("cmaes+adam", 1.0, 1.0)):
+        for d in (0, 1):
+            for k in (0, 1):
+                r = _seeded(method, d, k, 10.0 if method == "cmaes+adam" else 80.0, 9.0)  # own samples: ratio 1
+                rows.append(dict(r, key=f"{method}{d}{k}", hyper=hyper, rung="d125", objective="log",
+                                 heldout={"3000": {"cost": 9.0}, "4000": {"cost": 9.0}}))
+                scores.append({"key": f"{method}{d}{k}", "n": 256, "seeds": [5000, 6000],
+                               "heldout": {"5000": {"cost": cost * (1 + d)}, "6000": {"cost": cost * (1 + d)}}})
+    runs.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (tmp_path / "methods_large_t.jsonl").write_text("".join(json.dumps(s) + "\n" for s in scores))
+    bm.cmd_large(bm.build_parser().parse_args(["large"]))
+    out = capsys.readouterr().out
+    assert "8 of 8 runs scored on the 256-plant samples" in out
+    assert "| 0 | 2 / 2 | 8.00 | 0.50 |" in out and "| 1 | 2 / 2 | 8.00 | 0.50 |" in out  # 1/2 and 2/4, not 9/9

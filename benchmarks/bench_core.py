@@ -14,6 +14,7 @@ import argparse
 import time
 
 import jax
+from _args import positive_ints
 from _results import machine, timed, write_section  # noqa: I001
 
 import jaxdsc
@@ -23,7 +24,7 @@ from jaxdsc import scenario, sim
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="smaller horizon for the batched runs")
-    ap.add_argument("--batches", default="1,16,64,256,1024,4096,16384")
+    ap.add_argument("--batches", type=positive_ints, default="1,16,64,256,1024,4096,16384")
     ap.add_argument("--horizons", default="0.5,1,2,4", help="horizons (s) of the scaling-in-time rows")
     ap.add_argument("--horizon-batch", type=int, default=256, help="B of the scaling-in-time rows")
     args = ap.parse_args()
@@ -50,7 +51,7 @@ def main() -> None:
         tc = time.perf_counter() - t0
         return tc, timed(c, batch, reps=2 if b * sc_h.config.steps < 2e7 else 1)
 
-    for b in [int(x) for x in args.batches.split(",")]:
+    for b in args.batches:
         tc, t = measure(b, short)
         rate = b * short.config.steps / t
         thr.append(f"| {b} | {short.config.steps} | {tc:.2f} | {t:.3f} | {rate:.3g} | {rate * short.config.dt:.3g} |")

@@ -30,18 +30,17 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from bench_gpu_compile import forward  # noqa: E402
+from _args import positive_ints  # noqa: E402
+from bench_gpu_compile import forward, tape_problem  # noqa: E402
 
 import jaxdsc  # noqa: E402
-from jaxdsc import montecarlo, presets, scenario, tune  # noqa: E402
+from jaxdsc import montecarlo, presets  # noqa: E402
 
 
 def _peak_bytes() -> int | None:
@@ -86,16 +85,6 @@ def forward_mc(n: int, t_final: float, probe_s: float, budget: float, chunk: int
             "probe_compile_s": compile_s,
             "loop_steps_per_s": n * steps / wall, "projected_full_s": wall * t_final / t,
             "diverged": int(np.sum(study.metrics["scenario"]["diverged"])), "peak_bytes": _peak_bytes()}
-
-
-def tape_problem(b: int, t_final: float) -> tuple[Any, tuple]:
-    """The tape reverse-mode gradient of the batch cost over the 10 default gains (the tape at every size,
-    not the one-pass default) and its arguments (u, b perturbed yue2017 plants over t_final s, weights)."""
-    space = tune.GainSpace(names=tune.DEFAULT_TUNED)
-    sc = scenario.as_float(presets.yue2017(t_final=t_final))
-    batch = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(b), 0)
-    return (tune.batch_value_and_grad(space, tune.TAPE),
-            (space.to_unconstrained(sc.gains), batch, scenario.as_float(tune.CostWeights())))
 
 
 def gradient(b: int, t_final: float, probe_s: float, budget: float) -> dict:
@@ -157,7 +146,7 @@ def report(doc: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--n", default="10000,100000", help="Monte Carlo sizes, comma-separated")
+    ap.add_argument("--n", type=positive_ints, default="10000,100000", help="Monte Carlo sizes, comma-separated")
     ap.add_argument("--t-final", type=float, default=50.0, help="simulated seconds of the Monte Carlo runs")
     ap.add_argument("--chunk", type=int, default=100_000, help="largest chunk tried (halved until it fits)")
     ap.add_argument("--grad-b", type=int, default=1024, help="loops of the gradient (0: skip it)")
@@ -168,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path(os.environ.get("OUT", ".")), help="folder of bench_gpu.json")
     ap.add_argument("--write", action="store_true", help="write RESULTS.md section 'gpu'")
     args = ap.parse_args(argv)
-    ns = [int(x) for x in args.n.split(",") if x.strip()]
+    ns = args.n
     parts = len(ns) + (1 if args.grad_b else 0)
     share = args.budget_s / max(1, parts)
     dev = jax.devices()[0]

@@ -35,6 +35,7 @@ from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+from _args import positive_ints  # noqa: E402
 
 # An H100 SXM as XLA describes one (stream_executor's DeviceDescription), with the CUDA 12.9 runtime and driver
 # and the cuDNN 9 that jax 0.10.2's CUDA wheels install.  XLA's fusion and command-buffer decisions read it (the
@@ -119,11 +120,25 @@ def forward(pkg: Any, b: int, horizon: float, sharding: Any | None = None, dump_
     return row
 
 
+def tape_problem(b: int, t_final: float) -> tuple[Any, tuple]:
+    """The tape reverse-mode gradient of the batch cost over the 10 default gains (the tape at every size,
+    not the one-pass default) and its arguments (u, b perturbed yue2017 plants over t_final s, weights);
+    ``bench_gpu.py`` times it."""
+    import jax.numpy as jnp
+
+    from jaxdsc import montecarlo, presets, scenario, tune
+
+    space = tune.GainSpace(names=tune.DEFAULT_TUNED)
+    sc = scenario.as_float(presets.yue2017(t_final=t_final))
+    batch = montecarlo.sample(sc, montecarlo.default_uncertainty(), jnp.arange(b), 0)
+    return (tune.batch_value_and_grad(space, tune.TAPE),
+            (space.to_unconstrained(sc.gains), batch, scenario.as_float(tune.CostWeights())))
+
+
 def gradients(grad_b: int, sharding: Any | None) -> list[dict]:
     """Kernels per simulated step of the working tree's tuning gradient (``bench_grad_step.problem``: d45, 8
-    plants, 5 s at dt 5e-4, the default adjoint) and of the tape at ``grad_b`` loops (``bench_gpu.tape_problem``,
+    plants, 5 s at dt 5e-4, the default adjoint) and of the tape at ``grad_b`` loops (:func:`tape_problem`,
     0.5 s; skipped when 0)."""
-    import bench_gpu
     import bench_grad_step
     from _hlo import kernels_run
 
@@ -132,7 +147,7 @@ def gradients(grad_b: int, sharding: Any | None) -> list[dict]:
     space, steps, args = bench_grad_step.problem(jaxdsc, "d45", 8, 5.0, 5e-4)
     programs = [("tuning gradient", 8, steps, jaxdsc.tune.batch_value_and_grad(space, objective="log"), args)]
     if grad_b:
-        vg, args = bench_gpu.tape_problem(grad_b, 0.5)
+        vg, args = tape_problem(grad_b, 0.5)
         programs.append(("tape gradient", grad_b, args[1].config.steps, vg, args))
     rows = []
     for what, b, steps, fn, args in programs:
@@ -180,7 +195,7 @@ def report(doc: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rev", default="ff6dac5", help="git revision beside the working tree ('' for none)")
-    ap.add_argument("--b", default="256,1024,16384", help="batch sizes of the forward scan, comma-separated")
+    ap.add_argument("--b", type=positive_ints, default="256,1024,16384", help="batch sizes of the forward scan, comma-separated")
     ap.add_argument("--horizon", type=float, default=0.5, help="simulated seconds of the forward scan")
     ap.add_argument("--grad-b", type=int, default=1024, help="loops of the tape gradient (0: skip it)")
     ap.add_argument("--out", type=Path, default=Path(os.environ.get("OUT", ".")), help="folder of the json")
@@ -194,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import jaxdsc
 
-    bs = [int(x) for x in args.b.split(",") if x.strip()]
+    bs = args.b
     sharding = h100()
     t0 = time.perf_counter()
     doc: dict[str, Any] = {"rev": args.rev or None, "horizon": args.horizon, "jax": jax.__version__}

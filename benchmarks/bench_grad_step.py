@@ -30,6 +30,7 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
+from _args import positive_ints  # noqa: E402
 
 
 def problem(pkg: Any, rung: str, b: int, horizon: float, dt: float) -> tuple[Any, int, tuple]:
@@ -101,7 +102,7 @@ def table(before: list[dict], now: list[dict], rev: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rev", required=True, help="the git revision measured beside the working tree")
-    ap.add_argument("--b", default="8,64,256", help="batch sizes, comma-separated")
+    ap.add_argument("--b", type=positive_ints, default="8,64,256", help="batch sizes, comma-separated")
     ap.add_argument("--rung", default="d45", help="the design space (tune.LADDER)")
     ap.add_argument("--horizon", type=float, default=5.0)
     ap.add_argument("--dt", type=float, default=5e-4)
@@ -114,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import jaxdsc
 
-    bs = [int(x) for x in args.b.split(",") if x.strip()]
+    bs = args.b
     with tempfile.TemporaryDirectory() as tmp:
         before, now = measure([_import_rev(args.rev, tmp), jaxdsc], args.rung, bs, args.horizon, args.dt, args.reps,
                               args.rounds)

@@ -35,6 +35,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from _args import positive_ints
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
@@ -151,7 +153,7 @@ def table(now: list[dict], before: list[dict] | None, rev: str | None, sweep: li
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--b", default="64,256,1024,4096", help="batch sizes, comma-separated")
+    ap.add_argument("--b", type=positive_ints, default="64,256,1024,4096", help="batch sizes, comma-separated")
     ap.add_argument("--horizon", type=float, default=1.0, help="simulated seconds per timing (default step)")
     ap.add_argument("--reps", type=int, default=3, help="timed runs per measurement (best is kept)")
     ap.add_argument("--rev", default=None, help="also measure jaxdsc at this git revision, side by side")
@@ -159,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-sweep", action="store_true", help="skip the scan with the reference and the plant shared")
     ap.add_argument("--write", action="store_true", help="write RESULTS.md section 'kernels'")
     args = ap.parse_args(argv)
-    bs = [int(x) for x in args.b.split(",") if x.strip()]
+    bs = args.b
     sys.path.insert(0, str(ROOT))
     import jaxdsc
 

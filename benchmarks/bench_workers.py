@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+from _args import positive_ints
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
@@ -102,7 +104,7 @@ def table(rows: list[dict], workers: int) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--b", default="256,1024,4096", help="rollout_batch sizes, comma-separated")
+    ap.add_argument("--b", type=positive_ints, default="256,1024,4096", help="rollout_batch sizes, comma-separated")
     ap.add_argument("--horizon", type=float, default=1.0, help="rollout_batch horizon (s, default step)")
     ap.add_argument("--mc-n", type=int, default=4096, help="montecarlo.run samples")
     ap.add_argument("--mc-horizon", type=float, default=2.0, help="montecarlo.run horizon (s, default step)")
@@ -117,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     if workers < 2:
         print("this process may use one core only: nothing to compare")
         return 0
-    cases = _cases([int(x) for x in args.b.split(",") if x.strip()], args.horizon, args.mc_n, args.mc_horizon, workers)
+    cases = _cases(args.b, args.horizon, args.mc_n, args.mc_horizon, workers)
     cases = [c for c in cases if c["kind"] in args.cases.split(",")]
     body = table(measure(cases, workers, args.rounds), workers)
     print(body)

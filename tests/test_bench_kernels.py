@@ -153,3 +153,14 @@ def test_bench_scripts_run_tiny_on_cpu(tmp_path):
     doc = json.loads((tmp_path / "bench_gpu.json").read_text())
     assert [r["n"] for r in doc["forward"]] == [4, 8] and all(r["diverged"] == 0 for r in doc["forward"])
     assert doc["gradient"]["b"] == 2 and doc["kernels"]["kernels"] == rows[0]["kernels"]
+
+
+@pytest.mark.parametrize("script,flag", [("bench_gpu_compile", "--b"), ("bench_kernels", "--b"),
+                                         ("bench_grad_step", "--b"), ("bench_workers", "--b")])
+@pytest.mark.parametrize("bad", ["x", "256,,y", "0", ""])
+def test_batch_sizes_are_refused_with_a_message(script, flag, bad, capsys):
+    """A batch-size list that is not integers >= 1 is an argparse error naming the flag, before jax starts."""
+    mod = importlib.import_module(script)
+    with pytest.raises(SystemExit) as e:
+        mod.main([flag, bad])
+    assert e.value.code == 2 and f"{flag}: takes integers >= 1" in capsys.readouterr().err

@@ -437,16 +437,19 @@ def cmd_large(args: argparse.Namespace) -> None:
 
 def large_seed_tables(rows: list[dict], scored: dict[str, dict], n: int) -> None:
     """Print, for each gradient variant run with several optimiser seeds, the report's per-draw table and
-    two-level bootstrap (:func:`seed_table`) with every run's held-out cost taken from the ``n``-plant samples
-    in ``scored`` (its S column is the report's: it reads the training curves only).  Runs not scored yet
-    are left out and counted."""
-    have = [dict(r, heldout=scored[r["key"]]["heldout"]) for r in rows if r["key"] in scored]
-    print(f"{len(have)} of {len(rows)} runs scored on the {n}-plant samples")
-    c = [r for r in have if r["method"] == "cmaes"]
-    for lab in sorted({label(r) for r in have if r["method"] in GRADIENT}):
-        g = [r for r in have if label(r) == lab]
-        print(f"\n{lab} against CMA-ES, held-out on the {n}-plant samples:\n")
-        print("\n".join(seed_table(g, c)))
+    two-level bootstrap (:func:`seed_table`) for the hyper-parameter the report chose (:func:`chosen`), with
+    every run's held-out cost taken from the ``n``-plant samples in ``scored``.  Runs not scored yet are left
+    out (S too is then over the scored runs only) and counted."""
+    def on_large(rs: list[dict]) -> list[dict]:
+        return [dict(r, heldout=scored[r["key"]]["heldout"]) for r in rs if r["key"] in scored]
+
+    print(f"{sum(r['key'] in scored for r in rows)} of {len(rows)} runs scored on the {n}-plant samples")
+    ch = chosen(rows)
+    c = on_large(next(rs for k, rs in ch.items() if k[2] == "cmaes"))
+    for (_, _, lab), rs in sorted(ch.items()):
+        if rs[0]["method"] in GRADIENT:
+            print(f"\n{lab} ({HYPER[rs[0]['method']]}={rs[0]['hyper']:g}) against CMA-ES, held-out on the {n}-plant samples:\n")
+            print("\n".join(seed_table(on_large(rs), c)))
 
 
 def cmd_rescore(args: argparse.Namespace) -> None:

@@ -156,7 +156,7 @@ def test_bench_scripts_run_tiny_on_cpu(tmp_path):
 
 
 @pytest.mark.parametrize("script,flag", [("bench_gpu_compile", "--b"), ("bench_kernels", "--b"),
-                                         ("bench_grad_step", "--b"), ("bench_workers", "--b")])
+                                         ("bench_grad_step", "--b"), ("bench_workers", "--b"), ("bench_gpu", "--n")])
 @pytest.mark.parametrize("bad", ["x", "256,,y", "0", ""])
 def test_batch_sizes_are_refused_with_a_message(script, flag, bad, capsys):
     """A batch-size list that is not integers >= 1 is an argparse error naming the flag, before jax starts."""

@@ -143,8 +143,9 @@ def test_seed_table_per_draw_and_bootstrap():
 
 
 def test_large_with_optimiser_seeds_tables_the_larger_samples(tmp_path, monkeypatch, capsys):
-    """Runs with several optimiser seeds per draw: ``large`` prints the seed table with every run's held-out cost
-    read from the larger samples (here all scored already, so nothing is simulated), not from the runs' own."""
+    """Runs with several optimiser seeds per draw: ``large`` prints the seed table of the chosen learning rate with
+    every run's held-out cost read from the larger samples (here all scored already, so nothing is simulated), not
+    from the runs' own."""
     import json
 
     runs = tmp_path / "methods_runs_t.jsonl"
@@ -158,9 +159,16 @@ def test_large_with_optimiser_seeds_tables_the_larger_samples(tmp_path, monkeypa
                                  heldout={"3000": {"cost": 9.0}, "4000": {"cost": 9.0}}))
                 scores.append({"key": f"{method}{d}{k}", "n": 256, "seeds": [5000, 6000],
                                "heldout": {"5000": {"cost": cost * (1 + d)}, "6000": {"cost": cost * (1 + d)}}})
+    # another learning rate on draw 0, worse in training (so the report does not choose it), with a far higher score
+    worse = dict(_seeded("cmaes+adam", 0, 0, 10.0, 9.0), key="lr0.1", hyper=0.1, rung="d125", objective="log",
+                 curve=[[1.0, 5.0], [10.0, 2.0]], heldout={"3000": {"cost": 9.0}, "4000": {"cost": 9.0}})
+    rows.append(worse)
+    scores.append({"key": "lr0.1", "n": 256, "seeds": [5000, 6000], "heldout": {"5000": {"cost": 99.0}, "6000": {"cost": 99.0}}})
     runs.write_text("".join(json.dumps(r) + "\n" for r in rows))
     (tmp_path / "methods_large_t.jsonl").write_text("".join(json.dumps(s) + "\n" for s in scores))
+    monkeypatch.setattr(bm, "heldout_metrics", lambda *a: pytest.fail("every design was scored already"))
     bm.cmd_large(bm.build_parser().parse_args(["large"]))
     out = capsys.readouterr().out
-    assert "8 of 8 runs scored on the 256-plant samples" in out
+    assert "9 of 9 runs scored on the 256-plant samples" in out and "(lr=1) against CMA-ES" in out
     assert "| 0 | 2 / 2 | 8.00 | 0.50 |" in out and "| 1 | 2 / 2 | 8.00 | 0.50 |" in out  # 1/2 and 2/4, not 9/9
+    assert "| 4 / 4 | 8.00 (8.00–8.00) | 0.50 (0.50–0.50) |" in out  # the bootstrap row, without the other lr

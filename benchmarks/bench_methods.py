@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _args import int_list
 
 HERE = Path(__file__).resolve().parent
 RUNS = HERE / "methods_runs.jsonl"
@@ -88,14 +89,6 @@ def use_tag(tag: str | None) -> None:
 def read_jsonl(path: Path) -> list[dict]:
     """The rows of a JSON-lines file (none if it does not exist)."""
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
-
-
-def int_list(text: str) -> list[int]:
-    """The integers of ``A,B,...`` ([] if any is not one)."""
-    try:
-        return [int(x) for x in text.split(",")]
-    except ValueError:
-        return []
 
 
 def seed_pair(text: str, flag: str) -> list[int]:

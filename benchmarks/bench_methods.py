@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import os
 import subprocess
 import sys
@@ -71,6 +72,7 @@ def key(spec: dict) -> str:
             + (f"|h{','.join(map(str, spec['heldout_seeds']))}" if spec.get("heldout_seeds") else "")
             + (f"|g{spec['grad_dt']:g}" if spec.get("grad_dt") else "")
             + (f"|x{spec['switch']}" if spec.get("switch") else "")
+            + (f"|b{spec['switch_below']:g},{spec.get('switch_latest')}" if spec.get("switch_below") else "")
             + (f"|m{spec['v_limit']:g}" if spec.get("v_limit") else "")
             + (f"|f{spec['first_batch']}" if spec.get("first_batch") else "")
             + ("|c" if spec.get("corners") else "")  # (stored keys of the removed corners "startup": "|cs[W]")
@@ -186,6 +188,8 @@ def run_one(spec: dict) -> dict:
         kw["seed"] = optimiser_seed(spec)
     if spec.get("switch"):
         kw["after"] = spec["switch"]
+    if spec.get("switch_below"):
+        kw["below"], kw["latest"] = spec["switch_below"], spec.get("switch_latest")
     if spec.get("first_batch"):
         kw["first_batch"] = spec["first_batch"]
     if spec["method"] in GRADIENT:
@@ -210,8 +214,10 @@ def run_one(spec: dict) -> dict:
         method = tune.make_method(spec["method"], **kw)
     st = tune.optimize(space, train, training_weights(spec), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
-    start = spec["switch"] if spec.get("first_batch") else 0  # before the switch the costs are the first plants'
+    switched = next((i for i, r in enumerate(st.history) if r.get("phase") == 1.0), None)
+    start = (st.it if switched is None else switched) if spec.get("first_batch") else 0  # before: the first plants'
     row = {"key": key(spec), **spec, "d": space.size(st.u), "iters": st.it, "compile_s": st.compile_s,
+           **({"switched_at": switched} if spec["method"] in SWITCHED else {}),
            "wall_s": st.wall_s, "sims": st.sims, "best_cost": st.best_cost,
            "curve": [[round(r["wall_s"], 3), r["best_cost"]] for r in st.history[start:]],
            "cost_trace": [r["cost"] for r in st.history]}
@@ -257,6 +263,11 @@ def specs(args: argparse.Namespace) -> list[dict]:
                              f"(got {args.curriculum!r})")
         if args.window or args.first_batch or "cmaes+adam" not in args.methods.split(","):
             raise SystemExit("--curriculum applies to cmaes+adam alone, without --window or --first-batch")
+    if args.switch_below is not None and not 0 < args.switch_below < math.inf:
+        raise SystemExit(f"--switch-below must be a finite cost > 0 (got {args.switch_below})")
+    if args.switch_latest is not None and (args.switch_below is None or args.switch_latest < args.switch):
+        raise SystemExit(f"--switch-latest needs --switch-below and must be >= --switch {args.switch} "
+                         f"(got {args.switch_latest})")
     if args.schedule_iters is not None and args.schedule_iters < 1:
         raise SystemExit(f"--schedule-iters must be >= 1 (got {args.schedule_iters})")
     draws = int_list(args.draws)
@@ -283,6 +294,8 @@ def specs(args: argparse.Namespace) -> list[dict]:
                             **({"heldout_seeds": seeds} if seeds != list(HELDOUT_SEEDS) else {}),
                             **({"curriculum": curriculum} if curriculum and method == "cmaes+adam" else {}),
                             **({"switch": args.switch} if method in SWITCHED else {}),
+                            **({"switch_below": args.switch_below, "switch_latest": args.switch_latest}
+                               if args.switch_below and method == "cmaes+adam" else {}),
                             **({"v_limit": args.v_limit} if args.v_limit else {}),
                             **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
                             **({"corners": True} if args.corners else {}),
@@ -619,6 +632,8 @@ def label(r: dict) -> str:
     if r["method"] not in GRADIENT:
         return r["method"]
     return (f"{r['method']}/{r['objective']}" + (f"/after {r['switch']}" if r.get("switch") else "")
+            + (f"/until ≤ {r['switch_below']:g}" if r.get("switch_below") else "")
+            + (f" (at most {r['switch_latest']})" if r.get("switch_latest") else "")
             + (f"/window {r['window']:g} s" if r.get("window") else "")
             + (f"/gradient dt {r['grad_dt']:g} s" if r.get("grad_dt") else "")
             + (f"/smooth {r['smooth'][0]:g},{r['smooth'][1]:g}" if r.get("smooth") else "")
@@ -936,6 +951,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--switch", type=int, default=20,
                    help="cmaes+adam, cmaes+lbfgs: CMA-ES generations before the gradient method starts from its best "
                         "design (tune.Switch)")
+    r.add_argument("--switch-below", type=float, default=None, metavar="C",
+                   help="cmaes+adam: switch at the first generation >= --switch whose best cost is <= C "
+                        "(tune.Switch.below), at the latest at --switch-latest")
+    r.add_argument("--switch-latest", type=int, default=None, metavar="N", help="see --switch-below")
     r.add_argument("--v-limit", type=float, default=None,
                    help="M in the training cost (a margin below the held-out's 25; default: 25)")
     r.add_argument("--first-batch", type=int, default=None,

@@ -969,16 +969,31 @@ class Switch:
     costs before and after the switch are then over different batches, so at the switch the best
     iterate of :func:`optimize` starts over (``Step.rebase``): the result is the best design on
     the whole batch (a run that stops before the switch returns the first method's best on the
-    first loops, with its cost there), and the history's best cost may rise at the switch."""
+    first loops, with its cost there), and the history's best cost may rise at the switch.
+
+    ``below``: a switch on the first method's progress.  None: the switch comes after exactly
+    ``after`` iterations.  A cost C: it comes at the first iteration k >= ``after`` at which the
+    best cost the first method evaluated is <= C, or at ``latest`` (None: never forced; the run
+    may then stay with the first method to its end).  C is a training cost, so its scale is the
+    problem's (docs/methods.md, "A switch on progress")."""
 
     first: Any = dataclasses.field(default_factory=lambda: CMAES())
     then: Any = dataclasses.field(default_factory=lambda: Gradient())
     after: int = 20
     first_batch: int | None = None
+    below: float | None = None
+    latest: int | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.after, bool) or not isinstance(self.after, int) or self.after < 1:
             raise ValueError(f"Switch.after (CLI --switch-after) must be an integer >= 1 (got {self.after!r})")
+        b = self.below
+        if b is not None and (isinstance(b, bool) or not isinstance(b, (int, float)) or not 0 < b < math.inf):
+            raise ValueError(f"Switch.below must be None or a finite cost > 0 (got {b!r})")
+        lt = self.latest
+        if lt is not None and (isinstance(lt, bool) or not isinstance(lt, int) or lt < self.after or b is None):
+            raise ValueError(f"Switch.latest must be None or an integer >= after = {self.after}, "
+                             f"and needs below (got {lt!r})")
         fb = self.first_batch
         if fb is not None and (isinstance(fb, bool) or not isinstance(fb, int) or fb < 1):
             raise ValueError(f"Switch.first_batch must be None or an integer >= 1 (got {fb!r})")
@@ -1006,8 +1021,14 @@ class Switch:
         else:
             self.then.warmup(space, u, opt_state["inner"], train, w)
 
+    def _due(self, st: dict[str, Any]) -> bool:
+        """Whether the first phase ends before this iteration (``st``: the phase-0 state)."""
+        if st["k"] < self.after:
+            return False
+        return self.below is None or st["best"] <= self.below or (self.latest is not None and st["k"] >= self.latest)
+
     def step(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> Step:
-        if opt_state["phase"] == 1 or opt_state["k"] == self.after:
+        if opt_state["phase"] == 1 or self._due(opt_state):
             switch = opt_state["phase"] == 0
             if switch:  # the second method's first step, from the first's best
                 u = opt_state["best_u"]
@@ -1041,12 +1062,12 @@ def make_method(name: str, **kw: Any) -> Any:
     """A method object by its CLI name: 'adam' (:class:`Gradient` with :func:`make_optimizer`;
     keywords lr, iters, clip, and :class:`Gradient`'s), 'lbfgs' (:class:`LBFGS`), 'cmaes' (:class:`CMAES`),
     'random' (:class:`OnePlusOneES`), 'cmaes+adam' (:class:`Switch`: CMA-ES with the keywords
-    sigma0, popsize, seed for ``after`` iterations on the first ``first_batch`` loops, then 'adam'
-    with the others)."""
+    sigma0, popsize, seed for ``after`` iterations on the first ``first_batch`` loops, or until
+    ``below`` and at the latest ``latest``, then 'adam' with the others)."""
     if name == "cmaes+adam":
         first = CMAES(**{k: kw.pop(k) for k in ("sigma0", "popsize", "seed") if k in kw})
-        after, first_batch = kw.pop("after", 20), kw.pop("first_batch", None)
-        return Switch(first, make_method("adam", **kw), after, first_batch)
+        sw = {k: kw.pop(k) for k in ("after", "first_batch", "below", "latest") if k in kw}
+        return Switch(first, make_method("adam", **kw), **sw)
     if name == "adam":
         opt = make_optimizer(kw.pop("lr", 0.1), kw.pop("iters", 100), kw.pop("clip", 1.0))
         return Gradient(opt=opt, **kw)

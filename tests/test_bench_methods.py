@@ -42,14 +42,18 @@ def test_run_options_name_their_runs_and_bad_combinations_are_refused(tmp_path):
     base = _specs("--methods", "cmaes+adam", "--horizon", "10")[0]
     assert bm.key(base) == "d125|cmaes+adam|1.0|0|60.0|8|10.0|0.0005|64|log|x20"
     for opt, suffix in ((["--schedule-iters", "40"], "|n40"), (["--heldout-seeds", "3000,4000"], "|h3000,4000"),
-                        (["--curriculum", "5,20"], "|k5,20")):
+                        (["--curriculum", "5,20"], "|k5,20"), (["--switch-below", "1"], "|b1,None"),
+                        (["--switch-below", "0.5", "--switch-latest", "40"], "|b0.5,40")):
         s = _specs("--methods", "cmaes+adam", "--horizon", "10", *opt)[0]
         assert suffix in bm.key(s) and bm.key(s).replace(suffix, "") == bm.key(base)
     assert bm.label(_specs("--methods", "cmaes+adam", "--horizon", "10", "--curriculum", "5,20")[0]).endswith(
         "/first 20 over 5 s")
+    sw = _specs("--methods", "cmaes,cmaes+adam", "--switch", "10", "--switch-below", "1", "--switch-latest", "40")
+    assert "switch_below" not in sw[0] and bm.label(sw[1]).endswith("/after 10/until ≤ 1 (at most 40)")
     for bad in (["--curriculum", "5"], ["--curriculum", "10,20"], ["--curriculum", "5,0"],
                 ["--curriculum", "5,20", "--window", "2"], ["--heldout-seeds", "3000"],
-                ["--heldout-seeds", "3000,x"], ["--schedule-iters", "0"]):
+                ["--heldout-seeds", "3000,x"], ["--schedule-iters", "0"], ["--switch-below", "0"],
+                ["--switch-below", "inf"], ["--switch-latest", "40"], ["--switch-below", "1", "--switch-latest", "5"]):
         with pytest.raises(SystemExit):
             _specs("--methods", "cmaes+adam", "--horizon", "10", *bad)
     with pytest.raises(SystemExit):

@@ -4,6 +4,7 @@ excluded; resume == uninterrupted for every method (through the pickled payload,
 
 from __future__ import annotations
 
+import math
 import pickle
 
 import jax
@@ -226,6 +227,53 @@ def test_switch_runs_the_first_method_then_the_second_from_its_best():
         assert [r["cost"] for r in resumed.history] == [r["cost"] for r in h]
     with pytest.raises(ValueError, match="after"):
         tune.Switch(after=0)
+
+
+def test_switch_below_waits_for_the_first_method_to_reach_a_cost():
+    """Switch(below=C, latest=L): the switch comes at the first iteration k >= after whose best
+    first-phase cost is <= C, or at L; C above every cost is the fixed switch, iterate for iterate;
+    without ``latest`` a C never reached keeps the first method to the end; resume while waiting
+    == uninterrupted."""
+    sc, train, w = _problem()
+    space = tune.GainSpace(names=("lam",))
+    first = _switch_parts()[0]
+    alone = tune.optimize(space, train, w, 8, first, tune.init(space, sc, first), patience=100).history
+    best = np.minimum.accumulate([r["cost"] for r in alone])  # best after k + 1 iterations
+    assert best[1] > best[-1]  # CMA-ES improves after its second iteration, so the rule waits below
+    c = float(best[-1])
+    k = int(np.argmax(best <= c)) + 1  # iterations done when the best first reaches c
+
+    def run(iters, **kw):
+        m = tune.Switch(*_switch_parts(), after=2, **kw)
+        return m, tune.optimize(space, train, w, iters, m, tune.init(space, sc, m), patience=100)
+
+    _, h = run(k + 2, below=c)
+    assert [r["phase"] for r in h.history] == [0.0] * k + [1.0, 1.0]
+    assert [r["cost"] for r in h.history[:k]] == [r["cost"] for r in alone[:k]]
+    assert h.history[k]["cost"] == pytest.approx(c, rel=1e-6)  # Adam starts from CMA-ES's best
+    _, forced = run(5, below=c / 100, latest=3)
+    assert [r["phase"] for r in forced.history] == [0.0, 0.0, 0.0, 1.0, 1.0]
+    _, never = run(5, below=c / 100)
+    assert [r["phase"] for r in never.history] == [0.0] * 5
+    _, fixed = run(5)
+    _, loose = run(5, below=1e30)
+    assert [r["cost"] for r in loose.history] == [r["cost"] for r in fixed.history]
+    m, _ = run(0, below=c)
+    half = tune.optimize(space, train, w, k - 1, m, tune.init(space, sc, m), patience=100)  # past after, waiting
+    m2 = tune.Switch(*_switch_parts(), after=2, below=c)
+    resumed = tune.optimize(space, train, w, k + 2, m2, tune.state_from_payload(tune.state_to_payload(half, m), m2),
+                            patience=100)
+    assert [r["cost"] for r in resumed.history] == [r["cost"] for r in h.history]
+    for bad in (0.0, -1.0, math.inf, math.nan, True, "1"):
+        with pytest.raises(ValueError, match="below"):
+            tune.Switch(below=bad)
+    for bad in (1, True, 2.0):
+        with pytest.raises(ValueError, match="latest"):
+            tune.Switch(after=2, below=1.0, latest=bad)
+    with pytest.raises(ValueError, match="needs below"):
+        tune.Switch(after=2, latest=3)
+    sw = tune.make_method("cmaes+adam", seed=1, after=2, below=0.5, latest=4)
+    assert (sw.after, sw.below, sw.latest) == (2, 0.5, 4)
 
 
 def test_switch_first_batch_explores_on_the_first_loops_and_keeps_the_best_on_the_whole_batch():

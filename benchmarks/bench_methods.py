@@ -589,6 +589,43 @@ def cmd_gap(args: argparse.Namespace) -> None:
               f"| {fmt(m[2])} | {fmt(m[1] / c[1])} | {fmt(m[2] / c[2])} |")
 
 
+MATCH = ("rung", "budget", "batch", "horizon", "dt", "hyper", "draw")  # what two runs compared by `versus` share
+
+
+def versus_rows(a: list[dict], b: list[dict]) -> list[dict]:
+    """Run-by-run comparison of two variants of a switched method (e.g. two switch rules): each run of
+    ``a`` with the run of ``b`` on the same problem, draw and optimiser seed (:data:`MATCH`), their switch
+    points, their best training costs at the same iteration count (the fewer of the two runs'; their
+    paces may differ) and their held-out costs (the mean over the samples)."""
+    def k(r: dict) -> tuple:
+        return (*(r[f] for f in MATCH), r.get("opt_seed", 0))
+
+    other = {k(r): r for r in b if r["method"] in SWITCHED}
+    out = []
+    for r in sorted((r for r in a if r["method"] in SWITCHED and k(r) in other), key=k):
+        o = other[k(r)]
+        n = min(len(r["cost_trace"]), len(o["cost_trace"]))
+        out.append({"draw": r["draw"], "opt_seed": r.get("opt_seed", 0), "iters": n,
+                    "switched_at": (r.get("switched_at", r.get("switch")), o.get("switched_at", o.get("switch"))),
+                    "best": (min(r["cost_trace"][:n]), min(o["cost_trace"][:n])),
+                    "heldout": tuple(float(np.mean([h["cost"] for h in x["heldout"].values()])) for x in (r, o))})
+    return out
+
+
+def cmd_versus(args: argparse.Namespace) -> None:
+    rows = versus_rows(load(), load(HERE / f"methods_runs_{args.other}.jsonl"))
+    if not rows:
+        raise SystemExit(f"no switched run of {RUNS.name} has a match (same {', '.join(MATCH)}, optimiser seed) "
+                         f"in methods_runs_{args.other}.jsonl")
+    print(f"| draw | seed | switch at: this · {args.other} | iterations | best training cost there: this · {args.other} "
+          f"| held-out: this · {args.other} |\n|---|---|---|---|---|---|")
+    for v in rows:
+        print(f"| {v['draw']} | {v['opt_seed']} | {v['switched_at'][0]} · {v['switched_at'][1]} | {v['iters']} "
+              f"| {v['best'][0]:.4g} · {v['best'][1]:.4g} | {v['heldout'][0]:.4g} · {v['heldout'][1]:.4g} |")
+    lower = [sum(v[f][0] < v[f][1] for v in rows) for f in ("best", "heldout")]
+    print(f"\nthis tag lower on {lower[0]} of {len(rows)} at equal iterations, {lower[1]} of {len(rows)} held-out")
+
+
 # ----------------------------------------------------------------------------------------------
 # report
 # ----------------------------------------------------------------------------------------------
@@ -987,6 +1024,8 @@ def build_parser() -> argparse.ArgumentParser:
     gp.add_argument("--rung", default=None, help="only this rung (default: all)")
     gp.add_argument("--n", type=int, default=64, help="plants in the fresh sample")
     gp.add_argument("--seed", type=int, default=1000, help="its seed (default: the first held-out sample's plants)")
+    vs = sub.add_parser("versus", help="this tag's switched runs against another tag's, run by run at equal iterations")
+    vs.add_argument("--other", required=True, metavar="TAG", help="the other comparison's --tag")
     return ap
 
 
@@ -1007,6 +1046,8 @@ def main() -> None:
         cmd_pair(args)
     elif args.cmd == "gap":
         cmd_gap(args)
+    elif args.cmd == "versus":
+        cmd_versus(args)
     else:
         cmd_report(args)
 

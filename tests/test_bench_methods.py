@@ -176,3 +176,24 @@ def test_large_with_optimiser_seeds_tables_the_larger_samples(tmp_path, monkeypa
     assert "9 of 9 runs scored on the 256-plant samples" in out and "(lr=1) against CMA-ES" in out
     assert "| 0 | 2 / 2 | 8.00 | 0.50 |" in out and "| 1 | 2 / 2 | 8.00 | 0.50 |" in out  # 1/2 and 2/4, not 9/9
     assert "| 4 / 4 | 8.00 (8.00–8.00) | 0.50 (0.50–0.50) |" in out  # the bootstrap row, without the other lr
+
+
+def test_versus_compares_two_switch_rules_run_by_run_at_equal_iterations():
+    """`versus`: each switched run with the other tag's run of the same problem, draw and seed; the best
+    training costs over the fewer iterations of the two; runs without a match, and CMA-ES's, are left out."""
+    base = {"rung": "d125", "budget": 120.0, "batch": 8, "horizon": 10.0, "dt": 5e-4, "hyper": 0.3, "draw": 20}
+
+    def run(trace, held, **kw):
+        return dict(base, method="cmaes+adam", cost_trace=trace, heldout={"1": {"cost": held}, "2": {"cost": held + 0.2}},
+                    **kw)
+
+    rule = [run([5.0, 2.0, 0.5, 0.4], 1.0, switched_at=2, opt_seed=1),  # 4 iterations against the other's 3
+            run([3.0, 1.0], 0.3, switched_at=1),  # seed 0: its match is faster
+            run([1.0], 0.1, opt_seed=3), dict(run([1.0], 0.1), method="cmaes")]  # no match / not switched
+    fixed = [run([5.0, 0.9, 0.8], 0.5, switch=1, opt_seed=1), run([3.0, 1.0, 0.2, 0.1], 0.2, switched_at=1),
+             dict(run([3.0], 0.2, opt_seed=1), draw=21)]
+    v = bm.versus_rows(rule, fixed)
+    assert [(r["opt_seed"], r["iters"], r["switched_at"], r["best"]) for r in v] == [
+        (0, 2, (1, 1), (1.0, 1.0)), (1, 3, (2, 1), (0.5, 0.8))]
+    assert [r["heldout"] for r in v] == [pytest.approx((0.4, 0.3)), pytest.approx((1.1, 0.6))]
+    assert bm.versus_rows(rule, []) == []

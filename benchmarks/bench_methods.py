@@ -177,12 +177,18 @@ def optimiser_seed(spec: dict) -> int:
     return spec["draw"] + 1000 * spec.get("opt_seed", 0)
 
 
-def run_one(spec: dict) -> dict:
+def spec_problem(spec: dict):  # noqa: ANN201
+    """(gain space, training batch) of a run."""
     from jaxdsc import presets, scenario, tune
 
-    space = tune.GainSpace.ladder(spec["rung"])
     sc = scenario.as_float(presets.yue2017(dt=spec["dt"], t_final=spec["horizon"]))
-    train = plants(sc, spec["batch"], spec["draw"], spec.get("corners"))
+    return tune.GainSpace.ladder(spec["rung"]), plants(sc, spec["batch"], spec["draw"], spec.get("corners"))
+
+
+def spec_method(spec: dict):  # noqa: ANN201
+    """The tune method object of a run."""
+    from jaxdsc import tune
+
     kw = {HYPER[spec["method"]]: spec["hyper"]}
     if spec["method"] in STOCHASTIC:
         kw["seed"] = optimiser_seed(spec)
@@ -203,21 +209,29 @@ def run_one(spec: dict) -> dict:
     if spec.get("schedule"):
         kw["iters"] = spec["schedule"]  # the learning-rate schedule's length (tune.make_optimizer; default 100)
     if spec["method"] == "cmaes+lbfgs":  # a benchmark-only variant (measured, not kept in the library)
-        after, first_batch = kw.pop("after"), kw.pop("first_batch", None)
-        method = tune.Switch(tune.CMAES(seed=kw.pop("seed")), tune.LBFGS(**kw), after, first_batch)
-    elif spec.get("curriculum"):  # a horizon curriculum (benchmark only): Adam over the first W s for K iterations,
+        sw = {k: kw.pop(k) for k in ("after", "first_batch", "below", "latest") if k in kw}
+        return tune.Switch(tune.CMAES(seed=kw.pop("seed")), tune.LBFGS(**kw), **sw)
+    if spec.get("curriculum"):  # a horizon curriculum (benchmark only): Adam over the first W s for K iterations,
         w_s, k = spec["curriculum"]  # then over the whole horizon, from the best design so far, with a fresh state
         first = tune.make_method("cmaes+adam", **kw, horizon=w_s)
         adam = {n: v for n, v in kw.items() if n not in ("seed", "after")}
-        method = tune.Switch(first, tune.make_method("adam", **adam), first.after + k)
-    else:
-        method = tune.make_method(spec["method"], **kw)
+        return tune.Switch(first, tune.make_method("adam", **adam), first.after + k)
+    return tune.make_method(spec["method"], **kw)
+
+
+def run_one(spec: dict) -> dict:
+    from jaxdsc import presets, scenario, tune
+
+    space, train = spec_problem(spec)
+    method = spec_method(spec)
     st = tune.optimize(space, train, training_weights(spec), iters=10**9, patience=10**9, method=method,
                        budget_s=spec["budget"])
     switched = next((i for i, r in enumerate(st.history) if r.get("phase") == 1.0), None)
     start = (st.it if switched is None else switched) if spec.get("first_batch") else 0  # before: the first plants'
     row = {"key": key(spec), **spec, "d": space.size(st.u), "iters": st.it, "compile_s": st.compile_s,
            **({"switched_at": switched} if spec["method"] in SWITCHED else {}),
+           **({"exact_fallbacks": int(sum(r.get("exact_fallback", 0) for r in st.history))}
+              if any("exact_fallback" in r for r in st.history) else {}),
            "wall_s": st.wall_s, "sims": st.sims, "best_cost": st.best_cost,
            "curve": [[round(r["wall_s"], 3), r["best_cost"]] for r in st.history[start:]],
            "cost_trace": [r["cost"] for r in st.history]}
@@ -268,6 +282,10 @@ def specs(args: argparse.Namespace) -> list[dict]:
     if args.switch_latest is not None and (args.switch_below is None or args.switch_latest < args.switch):
         raise SystemExit(f"--switch-latest needs --switch-below and must be >= --switch {args.switch} "
                          f"(got {args.switch_latest})")
+    if args.switch_below is not None and (args.curriculum or not set(SWITCHED) & set(args.methods.split(","))
+                                          or (args.first_batch and args.switch_latest is None)):
+        raise SystemExit("--switch-below applies to cmaes+adam and cmaes+lbfgs, without --curriculum, and with "
+                         "--first-batch only beside --switch-latest (a run that never switches has no whole-batch cost)")
     if args.schedule_iters is not None and args.schedule_iters < 1:
         raise SystemExit(f"--schedule-iters must be >= 1 (got {args.schedule_iters})")
     draws = int_list(args.draws)
@@ -295,7 +313,7 @@ def specs(args: argparse.Namespace) -> list[dict]:
                             **({"curriculum": curriculum} if curriculum and method == "cmaes+adam" else {}),
                             **({"switch": args.switch} if method in SWITCHED else {}),
                             **({"switch_below": args.switch_below, "switch_latest": args.switch_latest}
-                               if args.switch_below and method == "cmaes+adam" else {}),
+                               if args.switch_below and method in SWITCHED else {}),
                             **({"v_limit": args.v_limit} if args.v_limit else {}),
                             **({"first_batch": args.first_batch} if args.first_batch and method in SWITCHED else {}),
                             **({"corners": True} if args.corners else {}),
@@ -530,8 +548,8 @@ def cmd_pair(args: argparse.Namespace) -> None:
     pairs = []
     for d in sorted(set(chains[0]) & set(chains[1])):
         a, b = chains[0][d], chains[1][d]
-        sw = a.get("switch")
-        if not sw or b.get("switch") != sw or a["cost_trace"][:sw] != b["cost_trace"][:sw]:
+        sw = a.get("switched_at") or a.get("switch")
+        if not sw or (b.get("switched_at") or b.get("switch")) != sw or a["cost_trace"][:sw] != b["cost_trace"][:sw]:
             raise SystemExit(f"draw {d}: the two runs do not share their CMA-ES phase")
         ta, tb = [p[0] for p in a["curve"]], [p[0] for p in b["curve"]]
         t, best = ta[sw - 1], min(a["cost_trace"][:sw])
@@ -589,7 +607,39 @@ def cmd_gap(args: argparse.Namespace) -> None:
               f"| {fmt(m[2])} | {fmt(m[1] / c[1])} | {fmt(m[2] / c[2])} |")
 
 
-MATCH = ("rung", "budget", "batch", "horizon", "dt", "hyper", "draw")  # what two runs compared by `versus` share
+def cmd_surrogate(args: argparse.Namespace) -> None:
+    """At the design a stored `cmaes+adam` run handed to Adam: its first phase rerun to the switch (checked
+    against the stored costs), then per training plant the exact and the surrogate cost and whether each
+    one's gradient is finite, with its norm (where Adam stood still, the surrogate had failed)."""
+    import jax
+
+    from jaxdsc import tune
+
+    r = next((r for r in load() if r["method"] == "cmaes+adam" and r["draw"] == args.draw
+              and r.get("opt_seed", 0) == args.opt_seed), None)
+    never = r is not None and "switched_at" in r and r["switched_at"] is None
+    if r is None or never or not (r.get("smooth") or r.get("window")) or r.get("first_batch"):
+        raise SystemExit(f"{RUNS.name} has no cmaes+adam run that switched, with a surrogate and without "
+                         f"--first-batch, on draw {args.draw}, optimiser seed {args.opt_seed}")
+    space, train = spec_problem(r)
+    w, method = training_weights(r), spec_method(r)
+    k = r.get("switched_at") or r["switch"]
+    st = tune.optimize(space, train, w, iters=k, patience=10**9, method=method.first)
+    same = np.allclose([h["cost"] for h in st.history], r["cost_trace"][:k], rtol=1e-5)
+    print(f"draw {args.draw}, seed {args.opt_seed}: best of {k} CMA-ES generations {st.best_cost:.4g} "
+          f"({'the stored run' if same else 'NOT the stored run: rounding differs'})")
+    print("| batch | plant | cost | gradient finite | gradient norm |\n|---|---|---|---|---|")
+    for name, batch in (("exact", train), ("surrogate", method.then.surrogate(train))):
+        j, _, g = jax.jit(tune.per_sample_gradients, static_argnums=(0, 1))(space, None, st.best_u,
+                                                                             space.explicit(batch), w)
+        leaves = [np.asarray(x, np.float64) for x in jax.tree.leaves(g)]
+        for b in range(len(j)):
+            ok = all(np.all(np.isfinite(x[b])) for x in leaves)
+            norm = np.sqrt(sum(np.sum(x[b] ** 2) for x in leaves)) if ok else np.nan
+            print(f"| {name} | {b} | {float(j[b]):.4g} | {'yes' if ok else 'no'} | {norm:.3g} |")
+
+
+MATCH = ("rung", "method", "objective", "budget", "batch", "horizon", "dt", "hyper", "draw")  # what `versus` pairs share
 
 
 def versus_rows(a: list[dict], b: list[dict]) -> list[dict]:
@@ -598,9 +648,13 @@ def versus_rows(a: list[dict], b: list[dict]) -> list[dict]:
     points, their best training costs at the same iteration count (the fewer of the two runs'; their
     paces may differ) and their held-out costs (the mean over the samples)."""
     def k(r: dict) -> tuple:
-        return (*(r[f] for f in MATCH), r.get("opt_seed", 0))
+        return (*(r[f] for f in MATCH), r.get("opt_seed", 0), tuple(sorted(r["heldout"])))
 
+    if any(r.get("first_batch") for r in a + b):
+        raise SystemExit("versus compares costs on one batch: runs with --first-batch change it at the switch")
     other = {k(r): r for r in b if r["method"] in SWITCHED}
+    if len(other) < sum(r["method"] in SWITCHED for r in b):
+        raise SystemExit("the other tag holds two runs of one problem, draw and seed")
     out = []
     for r in sorted((r for r in a if r["method"] in SWITCHED and k(r) in other), key=k):
         o = other[k(r)]
@@ -989,7 +1043,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cmaes+adam, cmaes+lbfgs: CMA-ES generations before the gradient method starts from its best "
                         "design (tune.Switch)")
     r.add_argument("--switch-below", type=float, default=None, metavar="C",
-                   help="cmaes+adam: switch at the first generation >= --switch whose best cost is <= C "
+                   help="cmaes+adam: switch at the first generation >= --switch once the best cost so far is <= C "
                         "(tune.Switch.below), at the latest at --switch-latest")
     r.add_argument("--switch-latest", type=int, default=None, metavar="N", help="see --switch-below")
     r.add_argument("--v-limit", type=float, default=None,
@@ -1024,6 +1078,9 @@ def build_parser() -> argparse.ArgumentParser:
     gp.add_argument("--rung", default=None, help="only this rung (default: all)")
     gp.add_argument("--n", type=int, default=64, help="plants in the fresh sample")
     gp.add_argument("--seed", type=int, default=1000, help="its seed (default: the first held-out sample's plants)")
+    sg = sub.add_parser("surrogate", help="a cmaes+adam run's design at the switch: exact vs surrogate per plant")
+    sg.add_argument("--draw", type=int, required=True)
+    sg.add_argument("--opt-seed", type=int, default=0)
     vs = sub.add_parser("versus", help="this tag's switched runs against another tag's, run by run at equal iterations")
     vs.add_argument("--other", required=True, metavar="TAG", help="the other comparison's --tag")
     return ap
@@ -1046,6 +1103,8 @@ def main() -> None:
         cmd_pair(args)
     elif args.cmd == "gap":
         cmd_gap(args)
+    elif args.cmd == "surrogate":
+        cmd_surrogate(args)
     elif args.cmd == "versus":
         cmd_versus(args)
     else:

@@ -472,14 +472,14 @@ def reduce_gradients(j: Array, aux: dict[str, Array], grad: dict[str, Array],
                      objective: str) -> tuple[Array, dict[str, Array], dict[str, Array]]:
     """(mean J, the batch gradient of ``objective``, aux with the per-sample ``cost``) from the
     per-sample values of :func:`per_sample_gradients`: a diverged or non-finite sample's gradient
-    is zero (see :func:`batch_value_and_grad` for the objectives)."""
+    is zero (see :func:`batch_value_and_grad` for the objectives); aux's ``grad_finite`` (B,) says
+    which samples' gradients were finite in every leaf."""
+    def ok(gr: Array) -> Array:  # (B,): the sample's part of this leaf is finite
+        return jnp.all(jnp.isfinite(gr), axis=tuple(range(1, gr.ndim)))
+
+    finite = functools.reduce(jnp.logical_and, [ok(gr) for gr in jax.tree.leaves(grad)])
     bad = aux["diverged"]
-    grad = jax.tree.map(
-        lambda gr: jnp.where(
-            (bad | ~jnp.all(jnp.isfinite(gr), axis=tuple(range(1, gr.ndim))))[(...,) + (None,) * (gr.ndim - 1)],
-            0.0, gr),
-        grad,
-    )
+    grad = jax.tree.map(lambda gr: jnp.where((bad | ~ok(gr))[(...,) + (None,) * (gr.ndim - 1)], 0.0, gr), grad)
     if objective in ("log", "unit"):
         if objective == "log":
             scale = j
@@ -487,7 +487,7 @@ def reduce_gradients(j: Array, aux: dict[str, Array], grad: dict[str, Array],
             sq = sum(jnp.sum(gr * gr, axis=tuple(range(1, gr.ndim))) for gr in jax.tree.leaves(grad))
             scale = jnp.where(sq > 0, jnp.sqrt(sq), 1.0)
         grad = jax.tree.map(lambda gr: gr / scale[(...,) + (None,) * (gr.ndim - 1)], grad)
-    return jnp.mean(j), jax.tree.map(lambda gr: jnp.mean(gr, axis=0), grad), dict(aux, cost=j)
+    return jnp.mean(j), jax.tree.map(lambda gr: jnp.mean(gr, axis=0), grad), dict(aux, cost=j, grad_finite=finite)
 
 
 @functools.lru_cache(maxsize=32)
@@ -623,13 +623,17 @@ class _JittedStep:
         """The optax state within the method's state."""
         return opt_state
 
+    def _programs(self, space: GainSpace) -> tuple[Callable, ...]:
+        """The step functions :meth:`warmup` compiles."""
+        return (self._f(space),)
+
     def warmup(self, space: GainSpace, u: dict[str, Array], opt_state: Any, train: Scenario, w: CostWeights) -> None:
         """Compile (and run, results discarded) the step for the start and for the state after one
         update (whose optimiser state may differ in dtype or weak type from the initial one), and
-        the exact batch cost if the gradient is a surrogate's."""
-        f = self._f(space)
-        out = f(u, self._inner(opt_state), train, w)
-        jax.block_until_ready(f(out[3], out[4], train, w))
+        if the gradient is a surrogate's, the exact batch cost and the exact step (its fallback)."""
+        for f in self._programs(space):
+            out = f(u, self._inner(opt_state), train, w)
+            jax.block_until_ready(f(out[3], out[4], train, w))
         if not self.exact:
             jax.block_until_ready(batch_cost(space)(u, train, w))
 
@@ -660,7 +664,16 @@ class Gradient(_JittedStep):
     learning-rate schedule start over, so the steps warm up again) and every later step scaled by
     a further 1/2.  With a surrogate the exact cost is computed first, so a rejected
     iterate costs one forward pass and no gradient.  The method's state then holds the optimiser
-    state, the best iterate, its cost and the step scale."""
+    state, the best iterate, its cost and the step scale.
+
+    A surrogate can fail where the exact model does not: near the ĉ projection's bound a smoothed
+    gate lets the surrogate's loops blow up, and their gradients overflow.  Such a sample's
+    gradient would be zero (as a diverged loop's is), and with every sample failing the iterate
+    would never move; a finite one too large for float32's norm makes the clipped step zero as
+    well.  So when the surrogate gives a zero gradient (not finite, or diverged) to a loop that
+    the exact model ran without diverging, or the batch gradient's norm is not finite, the
+    iteration takes the exact gradient instead (one more gradient of the batch, compiled in
+    :meth:`warmup`; the row says ``exact_fallback``)."""
 
     opt: optax.GradientTransformation = dataclasses.field(default_factory=make_optimizer)
     adjoint: Adjoint | None = None
@@ -702,14 +715,19 @@ class Gradient(_JittedStep):
             if guard is not None and self._rejects(j, guard):
                 return self._back(u, j, guard, _nb(train), row)
         jg, auxg, grad, u_next, inner = self._f(space)(u, self._inner(opt_state), train, w)
-        row = dict(_row(auxg), grad_norm=float(optax.tree.norm(grad)), **row)
         sims = _nb(train)
         if self.exact:
             j = jg
         else:
-            row["surrogate_cost"] = float(jg)
             share = 1.0 if self.horizon is None else self.horizon / train.config.t_final
             sims = _nb(train) * (1 + share)  # a window counts as its share of the horizon
+            lost = ~np.asarray(auxg["grad_finite"]) | np.asarray(auxg["diverged"])  # samples given a zero gradient
+            failed = bool(np.any(lost & ~np.asarray(aux["diverged"]))) or not math.isfinite(float(optax.tree.norm(grad)))
+            row.update(surrogate_cost=float(jg), exact_fallback=float(failed))
+            if failed:  # the surrogate failed where the exact model did not: this iteration's gradient is exact
+                _, auxg, grad, u_next, inner = self._exact_twin()._f(space)(u, self._inner(opt_state), train, w)
+                sims += _nb(train)
+        row = dict(_row(auxg), grad_norm=float(optax.tree.norm(grad)), **row)
         if guard is None:
             return Step(u, float(j), u_next, inner, sims, row)
         if self.exact and self._rejects(j, guard):  # (a surrogate's u was judged before its gradient)
@@ -721,6 +739,13 @@ class Gradient(_JittedStep):
         if float(scale) != 1.0:
             u_next = jax.tree.map(lambda a, b: a + scale * (b - a), u, u_next)
         return Step(u, float(j), u_next, guard, sims, dict(row, rejected=0.0, step_scale=float(scale)))
+
+    def _exact_twin(self) -> Gradient:
+        """This method on the training problem itself (the fallback of a failed surrogate)."""
+        return dataclasses.replace(self, horizon=None, smooth_vdot=0.0, smooth_chat=0.0)
+
+    def _programs(self, space: GainSpace) -> tuple[Callable, ...]:
+        return (self._f(space),) if self.exact else (self._f(space), self._exact_twin()._f(space))
 
     def _rejects(self, j: Array, guard: dict) -> bool:
         return not math.isfinite(float(j)) or float(j) > self.reject * float(guard["best"])
@@ -955,9 +980,10 @@ class OnePlusOneES:
 
 @dataclasses.dataclass(frozen=True)
 class Switch:
-    """Two methods in sequence: ``first`` for ``after`` iterations, then ``then`` from the best
-    design ``first`` evaluated (e.g. CMA-ES to get away from a diverging start, then the gradient
-    to descend).  Both are compiled before the first timed iteration.  The state says the phase:
+    """Two methods in sequence: ``first`` for ``after`` iterations (or longer, with ``below``),
+    then ``then`` from the best design ``first`` evaluated (e.g. CMA-ES to get away from a
+    diverging start, then the gradient to descend).  Both are compiled before the first timed
+    iteration.  The state says the phase:
     {"phase": 0, "k": iterations done, "best_u", "best", "inner": first's state} or
     {"phase": 1, "inner": then's state}.
 
@@ -989,11 +1015,14 @@ class Switch:
             raise ValueError(f"Switch.after (CLI --switch-after) must be an integer >= 1 (got {self.after!r})")
         b = self.below
         if b is not None and (isinstance(b, bool) or not isinstance(b, (int, float)) or not 0 < b < math.inf):
-            raise ValueError(f"Switch.below must be None or a finite cost > 0 (got {b!r})")
+            raise ValueError(f"Switch.below (CLI --switch-below) must be None or a finite cost > 0 (got {b!r})")
         lt = self.latest
-        if lt is not None and (isinstance(lt, bool) or not isinstance(lt, int) or lt < self.after or b is None):
-            raise ValueError(f"Switch.latest must be None or an integer >= after = {self.after}, "
-                             f"and needs below (got {lt!r})")
+        if lt is not None and b is None:
+            raise ValueError(f"Switch.latest (CLI --switch-latest; got {lt!r}) needs below: without it the switch "
+                             "comes at after")
+        if lt is not None and (isinstance(lt, bool) or not isinstance(lt, int) or lt < self.after):
+            raise ValueError(f"Switch.latest (CLI --switch-latest) must be None or an integer >= after = {self.after} "
+                             f"(got {lt!r})")
         fb = self.first_batch
         if fb is not None and (isinstance(fb, bool) or not isinstance(fb, int) or fb < 1):
             raise ValueError(f"Switch.first_batch must be None or an integer >= 1 (got {fb!r})")

@@ -50,10 +50,14 @@ def test_run_options_name_their_runs_and_bad_combinations_are_refused(tmp_path):
         "/first 20 over 5 s")
     sw = _specs("--methods", "cmaes,cmaes+adam", "--switch", "10", "--switch-below", "1", "--switch-latest", "40")
     assert "switch_below" not in sw[0] and bm.label(sw[1]).endswith("/after 10/until ≤ 1 (at most 40)")
+    assert _specs("--methods", "cmaes+lbfgs", "--switch-below", "1")[0]["switch_below"] == 1.0
+    with pytest.raises(SystemExit, match="switch-below applies"):
+        _specs("--methods", "cmaes,adam", "--switch-below", "1")
     for bad in (["--curriculum", "5"], ["--curriculum", "10,20"], ["--curriculum", "5,0"],
                 ["--curriculum", "5,20", "--window", "2"], ["--heldout-seeds", "3000"],
                 ["--heldout-seeds", "3000,x"], ["--schedule-iters", "0"], ["--switch-below", "0"],
-                ["--switch-below", "inf"], ["--switch-latest", "40"], ["--switch-below", "1", "--switch-latest", "5"]):
+                ["--switch-below", "inf"], ["--switch-latest", "40"], ["--switch-below", "1", "--switch-latest", "5"],
+                ["--switch-below", "1", "--curriculum", "5,20"], ["--switch-below", "1", "--first-batch", "4"]):
         with pytest.raises(SystemExit):
             _specs("--methods", "cmaes+adam", "--horizon", "10", *bad)
     with pytest.raises(SystemExit):
@@ -181,7 +185,8 @@ def test_large_with_optimiser_seeds_tables_the_larger_samples(tmp_path, monkeypa
 def test_versus_compares_two_switch_rules_run_by_run_at_equal_iterations():
     """`versus`: each switched run with the other tag's run of the same problem, draw and seed; the best
     training costs over the fewer iterations of the two; runs without a match, and CMA-ES's, are left out."""
-    base = {"rung": "d125", "budget": 120.0, "batch": 8, "horizon": 10.0, "dt": 5e-4, "hyper": 0.3, "draw": 20}
+    base = {"rung": "d125", "budget": 120.0, "batch": 8, "horizon": 10.0, "dt": 5e-4, "hyper": 0.3, "draw": 20,
+            "objective": "log"}
 
     def run(trace, held, **kw):
         return dict(base, method="cmaes+adam", cost_trace=trace, heldout={"1": {"cost": held}, "2": {"cost": held + 0.2}},
@@ -197,3 +202,8 @@ def test_versus_compares_two_switch_rules_run_by_run_at_equal_iterations():
         (0, 2, (1, 1), (1.0, 1.0)), (1, 3, (2, 1), (0.5, 0.8))]
     assert [r["heldout"] for r in v] == [pytest.approx((0.4, 0.3)), pytest.approx((1.1, 0.6))]
     assert bm.versus_rows(rule, []) == []
+    assert bm.versus_rows(rule, [dict(f, objective="mean") for f in fixed]) == []  # another objective: no match
+    with pytest.raises(SystemExit, match="two runs"):
+        bm.versus_rows(rule, fixed + fixed[:1])
+    with pytest.raises(SystemExit, match="first-batch"):
+        bm.versus_rows(rule, [dict(fixed[0], first_batch=4)])

@@ -190,6 +190,44 @@ def test_gradient_reject_goes_back_to_the_best_iterate_and_halves_the_step():
         tune.Gradient(reject=0.5)
 
 
+@pytest.mark.parametrize(("bad", "reject"), [(np.nan, None), (1e30, 10.0)])
+def test_a_failed_surrogate_gradient_falls_back_to_the_exact_one(monkeypatch, bad, reject):
+    """Gradient with a smoothed surrogate: where the surrogate's gradient is not finite for a loop the
+    exact model ran, or so large that the batch gradient's float32 norm overflows (a test double sets
+    the first loop's to NaN or 1e30), the iteration takes the exact gradient, so the iterates are the
+    exact method's (with or without the excursion safeguard); the row says so, and a surrogate that
+    does not fail keeps its own gradient.  One worker, so that the first loop is the only one broken."""
+    sc, train, w = _problem()
+    space = tune.GainSpace(names=("lam", "gamma"))
+    orig = tune.per_sample_gradients
+
+    def broken(space, adjoint, u, batch, w):
+        j, aux, g = orig(space, adjoint, u, batch, w)
+        if batch.config.smooth_chat > 0:
+            g = jax.tree.map(lambda x: x.at[0].set(bad), g)
+        return j, aux, g
+
+    def run(method):
+        return tune.optimize(space, train, w, 4, method, tune.init(space, sc, method), patience=100).history
+
+    smooth = tune.make_method("adam", lr=0.3, iters=6, smooth_chat=0.05, workers=1, reject=reject)
+    exact = tune.make_method("adam", lr=0.3, iters=6, workers=1, reject=reject)
+    fine = run(smooth)
+    assert [r["exact_fallback"] for r in fine] == [0.0] * 4
+    tune._gradient_programs.cache_clear()
+    monkeypatch.setattr(tune, "per_sample_gradients", broken)
+    try:
+        h = run(smooth)
+    finally:
+        monkeypatch.undo()
+        tune._gradient_programs.cache_clear()
+    ref = run(exact)
+    assert [r["exact_fallback"] for r in h] == [1.0] * 4
+    assert [r["cost"] for r in h] == pytest.approx([r["cost"] for r in ref], rel=1e-6)
+    assert [r["cost"] for r in fine[1:]] != pytest.approx([r["cost"] for r in ref[1:]], rel=1e-6)
+    assert h[1]["sims"] - h[0]["sims"] == 3 * train.x0.shape[0]  # exact cost, surrogate and exact gradients
+
+
 def _switch_parts():
     """CMA-ES and forward-mode Adam on one gain, the two halves of the Switch tests."""
     return tune.CMAES(sigma0=0.5, popsize=4, seed=1), tune.make_method("adam", lr=0.3, iters=6, adjoint=jaxdsc.Forward())
@@ -258,19 +296,28 @@ def test_switch_below_waits_for_the_first_method_to_reach_a_cost():
     _, fixed = run(5)
     _, loose = run(5, below=1e30)
     assert [r["cost"] for r in loose.history] == [r["cost"] for r in fixed.history]
-    m, _ = run(0, below=c)
+    m = tune.Switch(*_switch_parts(), after=2, below=c)
     half = tune.optimize(space, train, w, k - 1, m, tune.init(space, sc, m), patience=100)  # past after, waiting
     m2 = tune.Switch(*_switch_parts(), after=2, below=c)
     resumed = tune.optimize(space, train, w, k + 2, m2, tune.state_from_payload(tune.state_to_payload(half, m), m2),
                             patience=100)
     assert [r["cost"] for r in resumed.history] == [r["cost"] for r in h.history]
+    # the best cost so far is part of the saved state: C reached at iteration j, then two costlier iterations;
+    # with after = j + 2, resumed at j, the switch still comes at j + 2
+    costs = [r["cost"] for r in alone]
+    j = next(j for j in range(1, 6) if min(costs[j:j + 2]) > best[j - 1])
+    m = tune.Switch(*_switch_parts(), after=j + 2, below=float(best[j - 1]))
+    half = tune.optimize(space, train, w, j, m, tune.init(space, sc, m), patience=100)
+    resumed = tune.optimize(space, train, w, j + 3, m, tune.state_from_payload(tune.state_to_payload(half, m), m),
+                            patience=100)
+    assert [r["phase"] for r in resumed.history] == [0.0] * (j + 2) + [1.0]
     for bad in (0.0, -1.0, math.inf, math.nan, True, "1"):
         with pytest.raises(ValueError, match="below"):
             tune.Switch(below=bad)
     for bad in (1, True, 2.0):
         with pytest.raises(ValueError, match="latest"):
             tune.Switch(after=2, below=1.0, latest=bad)
-    with pytest.raises(ValueError, match="needs below"):
+    with pytest.raises(ValueError, match="latest .* needs below"):
         tune.Switch(after=2, latest=3)
     sw = tune.make_method("cmaes+adam", seed=1, after=2, below=0.5, latest=4)
     assert (sw.after, sw.below, sw.latest) == (2, 0.5, 4)

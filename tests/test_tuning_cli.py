@@ -219,7 +219,8 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
     for opt in ("--preset", "--iters", "--batch", "--horizon", "--dt", "--eval-horizon", "--eval-dt", "--eval-batch",
                 "--seed", "--w-track", "--w-late", "--w-effort", "--w-chatter", "--w-sat", "--w-peak", "--v-limit",
                 "--v-soft", "--tune", "--lr", "--mode", "--patience", "--baseline", "--out", "--resume", "--quiet",
-                "--schedule-iters", "--init", "--method-seed", "--v-margin", "--reject", "--switch-after", "--corners"):
+                "--schedule-iters", "--init", "--method-seed", "--v-margin", "--reject", "--switch-after", "--corners",
+                "--switch-below", "--switch-latest"):
         assert opt in text, opt
     # the defaults a new user gets: the setting of benchmarks/RESULTS.md "defaults-m23p50"
     args = cli.build_parser().parse_args([])
@@ -237,6 +238,20 @@ def test_help_lists_every_option(capsys: pytest.CaptureFixture[str]) -> None:
     m = runs.make_method(s)
     assert isinstance(m, tune.Switch) and m.after == 7 and m.name == "cmaes+adam"
     assert (m.first.sigma0, m.first.seed) == (0.3, 0) and (m.then.reject, m.then.smooth_chat) == (10.0, 0.05)
+    assert (m.below, m.latest) == (None, None) and set(s["method_options"]) == {"sigma0", "popsize", "seed", "after"}
+    # a switch on CMA-ES's progress: recorded with the run's settings (so a resume with other values is refused)
+    s = cli._train_settings(cli.build_parser().parse_args(
+        ["--method", "cmaes+adam", "--switch-after", "10", "--switch-below", "1", "--switch-latest", "40",
+         "--schedule-iters", "9"]))
+    m = runs.make_method(s)
+    assert (m.after, m.below, m.latest) == (10, 1.0, 40) and s["method_options"]["below"] == 1.0
+    for bad in (["--switch-latest", "5"], ["--switch-below", "1", "--switch-latest", "5"]):  # without C; L < N
+        with pytest.raises(runs.RunError, match="latest"):
+            runs.make_method(cli._train_settings(cli.build_parser().parse_args(
+                ["--method", "cmaes+adam", "--schedule-iters", "9", *bad])))
+    for method in ("adam", "cmaes"):
+        with pytest.raises(runs.RunError, match="cmaes\\+adam only"):
+            cli._train_settings(cli.build_parser().parse_args(["--method", method, "--switch-below", "1"]))
 
 
 def test_init_fine_tunes_from_an_earlier_run(full_run: Path, tmp_path: Path,

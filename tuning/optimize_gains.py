@@ -165,6 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(--objective mean|log); cmaes: CMA-ES (population evaluated as one batch); random: (1+1)-ES; "
                         "cmaes+adam: CMA-ES for --switch-after generations, then Adam from its best design")
     o.add_argument("--switch-after", type=_positive_int, default=20, metavar="N", help="see cmaes+adam")
+    o.add_argument("--switch-below", type=_positive_float, default=None, metavar="C", help="cmaes+adam: switch at the "
+                   "first generation >= N once the best training cost so far is <= C, at the latest at --switch-latest")
+    o.add_argument("--switch-latest", type=_positive_int, default=None, metavar="L", help="see --switch-below")
     o.add_argument("--budget-s", type=_positive_float, default=None, metavar="S",
                    help="wall-clock budget of the iterations in seconds (compilation excluded, reported apart); "
                         "the run also stops at --iters or by --patience")
@@ -259,18 +262,13 @@ class Progress:
 
 def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
     """The run's definition (jaxdsc.runs.train) from the options."""
+    if args.method != "cmaes+adam" and (args.switch_below, args.switch_latest) != (None, None):
+        raise SettingsError("--switch-below and --switch-latest apply to --method cmaes+adam only")
     return {
-        "preset": args.preset,
-        "batch": args.batch,
-        "horizon": args.horizon,
-        "dt": args.dt,
-        "seed": args.seed,
+        "preset": args.preset, "batch": args.batch, "horizon": args.horizon, "dt": args.dt, "seed": args.seed,
         "weights": {WEIGHT_OPTIONS[k]: float(getattr(args, k)) for k in WEIGHT_OPTIONS},
         "tune": list(args.tune if args.tune is not None else default_tune(args.controller)),
-        "lr": args.lr,
-        "mode": args.mode,
-        "objective": args.objective,
-        "patience": args.patience,
+        "lr": args.lr, "mode": args.mode, "objective": args.objective, "patience": args.patience,
         "schedule_iters": args.schedule_iters,
         "clip": runs.CLIP,
         "heldout_seed_offset": HELDOUT_SEED_OFFSET,
@@ -290,13 +288,14 @@ def _train_settings(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _method_options(args: argparse.Namespace) -> dict[str, Any]:
-    """Keyword arguments of tune.make_method for a non-Adam method (cmaes+adam: CMA-ES's, with 'after')."""
+    """Keyword arguments of tune.make_method for a non-Adam method (cmaes+adam: CMA-ES's and the switch's)."""
     if "adam" not in args.method and (args.smooth is not None or args.reject is not None):
         raise SettingsError("--smooth and --reject apply to --method adam and cmaes+adam only (gradient steps)")
     seed = args.seed if args.method_seed is None else args.method_seed
     if "cmaes" in args.method:
+        sw = {"after": args.switch_after, "below": args.switch_below, "latest": args.switch_latest}
         return {"sigma0": args.sigma0, "popsize": args.popsize, "seed": seed,
-                **({"after": args.switch_after} if args.method == "cmaes+adam" else {})}
+                **({k: v for k, v in sw.items() if v is not None} if args.method == "cmaes+adam" else {})}
     if args.method == "random":
         return {"scale": args.sigma0, "seed": seed}
     if args.objective not in ("mean", "log"):

@@ -88,6 +88,12 @@ def use_tag(tag: str | None) -> None:
                               f"methods-{tag}")
 
 
+def switch_point(r: dict) -> int | None:
+    """The generation at which a stored switched run handed over (None: it never did): recorded since
+    ``--switch-below``; the fixed ``switch`` for older runs."""
+    return r["switched_at"] if "switched_at" in r else r.get("switch")
+
+
 def read_jsonl(path: Path) -> list[dict]:
     """The rows of a JSON-lines file (none if it does not exist)."""
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
@@ -548,8 +554,8 @@ def cmd_pair(args: argparse.Namespace) -> None:
     pairs = []
     for d in sorted(set(chains[0]) & set(chains[1])):
         a, b = chains[0][d], chains[1][d]
-        sw = a.get("switched_at") or a.get("switch")
-        if not sw or (b.get("switched_at") or b.get("switch")) != sw or a["cost_trace"][:sw] != b["cost_trace"][:sw]:
+        sw = switch_point(a)
+        if not sw or switch_point(b) != sw or a["cost_trace"][:sw] != b["cost_trace"][:sw]:
             raise SystemExit(f"draw {d}: the two runs do not share their CMA-ES phase")
         ta, tb = [p[0] for p in a["curve"]], [p[0] for p in b["curve"]]
         t, best = ta[sw - 1], min(a["cost_trace"][:sw])
@@ -617,21 +623,20 @@ def cmd_surrogate(args: argparse.Namespace) -> None:
 
     r = next((r for r in load() if r["method"] == "cmaes+adam" and r["draw"] == args.draw
               and r.get("opt_seed", 0) == args.opt_seed), None)
-    never = r is not None and "switched_at" in r and r["switched_at"] is None
-    if r is None or never or not (r.get("smooth") or r.get("window")) or r.get("first_batch"):
+    if r is None or switch_point(r) is None or not (r.get("smooth") or r.get("window")) or r.get("first_batch"):
         raise SystemExit(f"{RUNS.name} has no cmaes+adam run that switched, with a surrogate and without "
                          f"--first-batch, on draw {args.draw}, optimiser seed {args.opt_seed}")
     space, train = spec_problem(r)
     w, method = training_weights(r), spec_method(r)
-    k = r.get("switched_at") or r["switch"]
+    k = switch_point(r)
     st = tune.optimize(space, train, w, iters=k, patience=10**9, method=method.first)
     same = np.allclose([h["cost"] for h in st.history], r["cost_trace"][:k], rtol=1e-5)
     print(f"draw {args.draw}, seed {args.opt_seed}: best of {k} CMA-ES generations {st.best_cost:.4g} "
           f"({'the stored run' if same else 'NOT the stored run: rounding differs'})")
     print("| batch | plant | cost | gradient finite | gradient norm |\n|---|---|---|---|---|")
+    per_sample = jax.jit(tune.per_sample_gradients, static_argnums=(0, 1))
     for name, batch in (("exact", train), ("surrogate", method.then.surrogate(train))):
-        j, _, g = jax.jit(tune.per_sample_gradients, static_argnums=(0, 1))(space, None, st.best_u,
-                                                                             space.explicit(batch), w)
+        j, _, g = per_sample(space, None, st.best_u, space.explicit(batch), w)
         leaves = [np.asarray(x, np.float64) for x in jax.tree.leaves(g)]
         for b in range(len(j)):
             ok = all(np.all(np.isfinite(x[b])) for x in leaves)
@@ -660,7 +665,7 @@ def versus_rows(a: list[dict], b: list[dict]) -> list[dict]:
         o = other[k(r)]
         n = min(len(r["cost_trace"]), len(o["cost_trace"]))
         out.append({"draw": r["draw"], "opt_seed": r.get("opt_seed", 0), "iters": n,
-                    "switched_at": (r.get("switched_at", r.get("switch")), o.get("switched_at", o.get("switch"))),
+                    "switched_at": (switch_point(r), switch_point(o)),
                     "best": (min(r["cost_trace"][:n]), min(o["cost_trace"][:n])),
                     "heldout": tuple(float(np.mean([h["cost"] for h in x["heldout"].values()])) for x in (r, o))})
     return out

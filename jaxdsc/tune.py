@@ -472,14 +472,12 @@ def reduce_gradients(j: Array, aux: dict[str, Array], grad: dict[str, Array],
                      objective: str) -> tuple[Array, dict[str, Array], dict[str, Array]]:
     """(mean J, the batch gradient of ``objective``, aux with the per-sample ``cost``) from the
     per-sample values of :func:`per_sample_gradients`: a diverged or non-finite sample's gradient
-    is zero (see :func:`batch_value_and_grad` for the objectives); aux's ``grad_finite`` (B,) says
-    which samples' gradients were finite in every leaf."""
-    def ok(gr: Array) -> Array:  # (B,): the sample's part of this leaf is finite
-        return jnp.all(jnp.isfinite(gr), axis=tuple(range(1, gr.ndim)))
-
-    finite = functools.reduce(jnp.logical_and, [ok(gr) for gr in jax.tree.leaves(grad)])
-    bad = aux["diverged"]
-    grad = jax.tree.map(lambda gr: jnp.where((bad | ~ok(gr))[(...,) + (None,) * (gr.ndim - 1)], 0.0, gr), grad)
+    is zero, leaf by leaf (see :func:`batch_value_and_grad` for the objectives); aux's
+    ``grad_zeroed`` (B,) says which samples' gradients were zeroed, in some leaf or all."""
+    leaves, treedef = jax.tree.flatten(grad)
+    zero = [aux["diverged"] | ~jnp.all(jnp.isfinite(gr), axis=tuple(range(1, gr.ndim))) for gr in leaves]  # (B,)
+    grad = treedef.unflatten([jnp.where(z[(...,) + (None,) * (gr.ndim - 1)], 0.0, gr)
+                              for z, gr in zip(zero, leaves, strict=True)])
     if objective in ("log", "unit"):
         if objective == "log":
             scale = j
@@ -487,7 +485,8 @@ def reduce_gradients(j: Array, aux: dict[str, Array], grad: dict[str, Array],
             sq = sum(jnp.sum(gr * gr, axis=tuple(range(1, gr.ndim))) for gr in jax.tree.leaves(grad))
             scale = jnp.where(sq > 0, jnp.sqrt(sq), 1.0)
         grad = jax.tree.map(lambda gr: gr / scale[(...,) + (None,) * (gr.ndim - 1)], grad)
-    return jnp.mean(j), jax.tree.map(lambda gr: jnp.mean(gr, axis=0), grad), dict(aux, cost=j, grad_finite=finite)
+    zeroed = functools.reduce(jnp.logical_or, zero)
+    return jnp.mean(j), jax.tree.map(lambda gr: jnp.mean(gr, axis=0), grad), dict(aux, cost=j, grad_zeroed=zeroed)
 
 
 @functools.lru_cache(maxsize=32)
@@ -715,19 +714,20 @@ class Gradient(_JittedStep):
             if guard is not None and self._rejects(j, guard):
                 return self._back(u, j, guard, _nb(train), row)
         jg, auxg, grad, u_next, inner = self._f(space)(u, self._inner(opt_state), train, w)
-        sims = _nb(train)
+        sims, norm = _nb(train), float(optax.tree.norm(grad))
         if self.exact:
             j = jg
         else:
             share = 1.0 if self.horizon is None else self.horizon / train.config.t_final
             sims = _nb(train) * (1 + share)  # a window counts as its share of the horizon
-            lost = ~np.asarray(auxg["grad_finite"]) | np.asarray(auxg["diverged"])  # samples given a zero gradient
-            failed = bool(np.any(lost & ~np.asarray(aux["diverged"]))) or not math.isfinite(float(optax.tree.norm(grad)))
+            zeroed = np.asarray(auxg["grad_zeroed"]) & ~np.asarray(aux["diverged"])
+            failed = bool(np.any(zeroed)) or not math.isfinite(norm)
             row.update(surrogate_cost=float(jg), exact_fallback=float(failed))
             if failed:  # the surrogate failed where the exact model did not: this iteration's gradient is exact
                 _, auxg, grad, u_next, inner = self._exact_twin()._f(space)(u, self._inner(opt_state), train, w)
+                norm = float(optax.tree.norm(grad))
                 sims += _nb(train)
-        row = dict(_row(auxg), grad_norm=float(optax.tree.norm(grad)), **row)
+        row = dict(_row(auxg), grad_norm=norm, **row)
         if guard is None:
             return Step(u, float(j), u_next, inner, sims, row)
         if self.exact and self._rejects(j, guard):  # (a surrogate's u was judged before its gradient)
